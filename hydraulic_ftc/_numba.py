@@ -2,7 +2,7 @@
 
 Numba invalidates a cached function only when its own file changes, not when a
 kernel it inlines from another file does. Keying the cache directory on a hash
-of every kernel source makes a stale cache impossible.
+of every kernel source (each module importing this one) makes a stale cache impossible.
 """
 
 from __future__ import annotations
@@ -18,9 +18,11 @@ _PACKAGE = Path(__file__).resolve().parent
 
 def _source_hash() -> str:
     digest = hashlib.sha256()
-    for path in sorted(_PACKAGE.glob("*.py")):
-        digest.update(path.name.encode())
-        digest.update(path.read_bytes())
+    for path in sorted(_PACKAGE.rglob("*.py")):
+        source = path.read_bytes()
+        if path.name == "_numba.py" or b"hydraulic_ftc._numba import" in source:
+            digest.update(path.name.encode())
+            digest.update(source)
     digest.update(numba.__version__.encode())
     return digest.hexdigest()[:16]
 
