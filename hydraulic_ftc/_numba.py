@@ -31,4 +31,6 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     _base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
     numba.config.CACHE_DIR = str(_base / "hydraulic_ftc" / f"numba-{_source_hash()}")
 
-jit = numba.njit(cache=True, fastmath=False, nogil=True)
+# error_model="numpy": a division by zero gives inf/nan, which the kernels test
+# for and report as a status, instead of raising inside the control loop.
+jit = numba.njit(cache=True, nogil=True, error_model="numpy")

@@ -16,6 +16,7 @@ import numpy as np
 from hydraulic_ftc._numba import jit
 from hydraulic_ftc.arm import Array, arm_derivatives, arm_dynamics
 from hydraulic_ftc.hydraulics import HydraulicParams, chamber_volumes, force_rate_split
+from hydraulic_ftc.linalg import matvec, rmatvec, solve, solve_transposed
 from hydraulic_ftc.plant import ValveParams
 
 # Status codes of ftc_law; the safe output (xs = 0) goes with every non-OK code.
@@ -107,7 +108,7 @@ def ftc_law(
     M, c, G, yL, J = arm_dynamics(ap, q, qd)
     dM, dc_dq, dc_dqd, dG, dJ = arm_derivatives(ap, q, qd)
     F = hp.A1 * P1 - hp.A2 * P2
-    qdd = np.linalg.solve(M, J.T @ F - c - G)
+    qdd = solve(M, rmatvec(J, F) - c - G)
     e1 = q - ref[0]
     e2 = qd - ref[1]
     xi = qdd - ref[2]
@@ -127,10 +128,10 @@ def ftc_law(
     for k in range(n):
         Mdot += dM[k] * qd[k]
         Jdot += dJ[k] * qd[k]
-    hdot = dc_dq @ qd + dc_dqd @ qdd + dG @ qd
-    rhs = M @ (ref[3] + v) + Mdot @ qdd + hdot - Jdot.T @ F
-    Fdot = np.linalg.solve(J.T, rhs)
-    yd = J @ qd
+    hdot = matvec(dc_dq, qd) + matvec(dc_dqd, qdd) + matvec(dG, qd)
+    rhs = matvec(M, ref[3] + v) + matvec(Mdot, qdd) + hdot - rmatvec(Jdot, F)
+    Fdot = solve_transposed(J, rhs)
+    yd = matvec(J, qd)
     Fdrift, _ = force_rate_split(P1, P2, V1, V2, yd, np.ones(n, dtype=np.bool_), hp)
     Z = Fdot - Fdrift
     _, b = force_rate_split(P1, P2, V1, V2, yd, Z >= 0.0, hp)

@@ -17,6 +17,7 @@ from hydraulic_ftc._numba import jit
 from hydraulic_ftc.arm import Array, arm_dynamics
 from hydraulic_ftc.controller import sig
 from hydraulic_ftc.hydraulics import HydraulicParams
+from hydraulic_ftc.linalg import rmatvec, solve
 
 
 class ObserverGains(NamedTuple):
@@ -34,10 +35,10 @@ def observer_derivative(
 ) -> tuple[Array, Array]:
     """Right-hand side of (17): d/dt of the estimates (x1h [rad], x2h [rad/s])."""
     M, c, G, _, J = arm_dynamics(ap, x1, x2h)
-    tau = J.T @ (hp.A1 * P1 - hp.A2 * P2)
+    tau = rmatvec(J, hp.A1 * P1 - hp.A2 * P2)
     w1 = x1h - x1
     d1 = x2h - og.l1 * sig(w1, og.sigma1)
-    d2 = np.linalg.solve(M, tau - c - G) - og.l2 * sig(w1, og.sigma2)
+    d2 = solve(M, tau - c - G) - og.l2 * sig(w1, og.sigma2)
     return d1, d2
 
 

@@ -111,12 +111,12 @@ COMMON: tuple[ParamSpec, ...] = (
     ParamSpec(
         "hydraulics.neutral_positions",
         DOUBLE_ARRAY,
-        [1.25, 2.75],
+        [1.3, 2.7],
         "joint angles q_ref where the chamber volumes are V10 and V20 [rad]",
     ),
     ParamSpec("valve.tau_s", DOUBLE, 0.0, "servo-valve time constant [s]; 0 means xs = ks u", lo=0.0),
     _positive("valve.ks", 1.0, "servo-valve gain [m per command unit]"),
-    _positive("valve.xs_max", 5.0e-3, "spool travel limit [m]"),
+    _positive("valve.xs_max", 1.0e-3, "spool travel limit [m]"),
 )
 
 PLANT: tuple[ParamSpec, ...] = (
@@ -135,7 +135,7 @@ PLANT: tuple[ParamSpec, ...] = (
         [],
         "explicit initial [P1 per joint..., P2 per joint...] [Pa]; empty: static equilibrium",
     ),
-    ParamSpec("substeps", INTEGER, 2, "RK4 steps of the plant per control period", lo=1, hi=1000),
+    ParamSpec("substeps", INTEGER, 1, "RK4 steps of the plant per control period", lo=1, hi=1000),
 )
 
 CONTROLLER: tuple[ParamSpec, ...] = (

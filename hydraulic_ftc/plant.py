@@ -15,6 +15,7 @@ import numpy as np
 from hydraulic_ftc._numba import jit
 from hydraulic_ftc.arm import Array, arm_dynamics
 from hydraulic_ftc.hydraulics import HydraulicParams, chamber_volumes, pressure_rates
+from hydraulic_ftc.linalg import matvec, rmatvec, solve
 
 # Status codes shared by the plant kernels and their Python wrappers.
 OK = 0
@@ -27,7 +28,7 @@ class ValveParams(NamedTuple):
 
     tau_s: float = 0.0  # time constant [s]; 0 means xs = ks u
     ks: float = 1.0  # valve gain [m per command unit]
-    xs_max: float = 5.0e-3  # spool travel limit [m]
+    xs_max: float = 1.0e-3  # spool travel limit [m]
 
 
 @jit
@@ -57,8 +58,8 @@ def plant_derivative(
         if V1[i] <= 0.0 or V2[i] <= 0.0:
             status = STROKE_EXCEEDED
     F = hp.A1 * P1 - hp.A2 * P2
-    qdd = np.linalg.solve(M, J.T @ F - c - G)
-    dP1, dP2 = pressure_rates(xs, P1, P2, V1, V2, J @ qd, hp)
+    qdd = solve(M, rmatvec(J, F) - c - G)
+    dP1, dP2 = pressure_rates(xs, P1, P2, V1, V2, matvec(J, qd), hp)
     dx = np.empty(5 * n)
     dx[0:n] = qd
     dx[n : 2 * n] = qdd
@@ -69,6 +70,15 @@ def plant_derivative(
     else:
         dx[4 * n : 5 * n] = 0.0
     return dx, status
+
+
+@jit
+def _axpy(x: Array, a: float, k: Array) -> Array:
+    """x + a k in one allocation."""
+    out = np.empty_like(x)
+    for i in range(x.shape[0]):
+        out[i] = x[i] + a * k[i]
+    return out
 
 
 @jit
@@ -93,10 +103,13 @@ def plant_step(
     status = OK
     for _ in range(substeps):
         k1, s1 = plant_derivative(x, u, ap, hp, vp, yL_ref)
-        k2, s2 = plant_derivative(x + 0.5 * h * k1, u, ap, hp, vp, yL_ref)
-        k3, s3 = plant_derivative(x + 0.5 * h * k2, u, ap, hp, vp, yL_ref)
-        k4, s4 = plant_derivative(x + h * k3, u, ap, hp, vp, yL_ref)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        k2, s2 = plant_derivative(_axpy(x, 0.5 * h, k1), u, ap, hp, vp, yL_ref)
+        k3, s3 = plant_derivative(_axpy(x, 0.5 * h, k2), u, ap, hp, vp, yL_ref)
+        k4, s4 = plant_derivative(_axpy(x, h, k3), u, ap, hp, vp, yL_ref)
+        x_new = np.empty_like(x)
+        for i in range(x.shape[0]):
+            x_new[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        x = x_new
         if status == OK:
             status = max(s1, s2, s3, s4)
     if vp.tau_s <= 0.0:

@@ -13,13 +13,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from hydraulic_ftc import controller as ctl
 from hydraulic_ftc import plant as plt_
 from hydraulic_ftc._numba import jit
-from hydraulic_ftc.arm import Array
+from hydraulic_ftc.arm import Array, arm_dynamics
 from hydraulic_ftc.config import Config
 from hydraulic_ftc.controller import FtcGains, ftc_law
 from hydraulic_ftc.hydraulics import HydraulicParams
+from hydraulic_ftc.linalg import rmatvec
 from hydraulic_ftc.observer import ObserverGains, observer_update
 from hydraulic_ftc.plant import ValveParams, plant_step
 
@@ -54,15 +54,18 @@ def closed_loop(
     ctrl: Array,
     ctrl_status: Array,
     plant_status: Array,
+    tau: Array,
 ) -> int:
     """Run samples ``k_start <= k < k_stop``, filling the preallocated logs in place.
 
     ``state[k]`` is the plant state at t_k, ``xhat[k]`` the estimate [x1h, x2h],
-    ``ctrl[k]`` holds ``[u, xs, e1, e2, xi, v]`` (6, n). Returns the index of the
+    ``ctrl[k]`` holds ``[u, xs, e1, e2, xi, v]`` (6, n), ``tau[k]`` the joint
+    torque J^T F [N m]. Returns the index of the
     first sample whose plant step failed (stroke, non-finite), else ``k_stop``.
     Chunked calls let the caller show progress.
     """
     n = refs.shape[2]
+    y_prev = measurement(state[max(k_start - 1, 0)], n)
     for k in range(k_start, k_stop):
         x = state[k]
         y = measurement(x, n)
@@ -71,7 +74,7 @@ def closed_loop(
             xhat[0, n : 2 * n] = 0.0
         else:
             x1h, x2h = observer_update(
-                xhat[k - 1, 0:n], xhat[k - 1, n : 2 * n], measurement(state[k - 1], n), y, dt, observer_substeps, ap, hp, og
+                xhat[k - 1, 0:n], xhat[k - 1, n : 2 * n], y_prev, y, dt, observer_substeps, ap, hp, og
             )
             xhat[k, 0:n] = x1h
             xhat[k, n : 2 * n] = x2h
@@ -85,6 +88,9 @@ def closed_loop(
         ctrl[k, 4] = xi
         ctrl[k, 5] = v
         ctrl_status[k] = status
+        _, _, _, _, J = arm_dynamics(ap, y[0], x[n : 2 * n])
+        tau[k] = rmatvec(J, hp.A1 * y[1] - hp.A2 * y[2])
+        y_prev = y
         if k + 1 < state.shape[0]:
             x_next, pstatus = plant_step(x, u, dt, plant_substeps, ap, hp, vp, yL_ref)
             state[k + 1] = x_next
@@ -130,30 +136,17 @@ def simulate(
     ctrl = np.full((N, 6, n), np.nan)
     ctrl_status = np.zeros(N, dtype=np.int64)
     plant_status = np.zeros(N, dtype=np.int64)
+    tau = np.full((N, n), np.nan)
     stop = N
     for k0 in range(0, N, chunk):
         k1 = min(k0 + chunk, N)
         stop = closed_loop(
             cfg.plant.x0, refs, m.dt, cfg.plant.substeps, cfg.observer.substeps, m.arm.params, m.hp, m.vp,
-            m.yL_ref, cfg.controller.gains, cfg.observer.gains, k0, k1, state, xhat, ctrl, ctrl_status, plant_status,
+            m.yL_ref, cfg.controller.gains, cfg.observer.gains, k0, k1, state, xhat, ctrl, ctrl_status, plant_status, tau,
         )
         if progress is not None:
             progress(k1, N)
         if stop < k1:
             break
-    tau = joint_torques(cfg, state)
     return Trace(t, stamps, state, xhat, ctrl, refs, ctrl_status, plant_status, tau, stop if stop < N else N)
 
-
-def joint_torques(cfg: Config, state: Array) -> Array:
-    """tau = J^T (A1 P1 - A2 P2) [N m] for each row of ``state``."""
-    n, hp = cfg.model.n, cfg.model.hp
-    tau = np.full((state.shape[0], n), np.nan)
-    for k, x in enumerate(state):
-        if np.all(np.isfinite(x)):
-            J = cfg.model.arm.jacobian(x[:n])
-            tau[k] = J.T @ (hp.A1 * x[2 * n : 3 * n] - hp.A2 * x[3 * n : 4 * n])
-    return tau
-
-
-STATUS_TEXT = {**{f"controller:{k}": v for k, v in ctl.STATUS_TEXT.items()}}
