@@ -45,25 +45,29 @@ _DISPLAY_UNITS = {"N": (1e-3, "kN"), "Pa": (1e-6, "MPa"), "m": (1e3, "mm")}
 
 
 def _print_feasibility(report, console) -> None:  # type: ignore[no-untyped-def]
+    from rich import box
     from rich.markup import escape
     from rich.table import Table
 
     def fmt(value: float, scale: float) -> str:
         return "-inf" if value == -float("inf") else "inf" if value == float("inf") else f"{value * scale:.3g}"
 
-    table = Table(title=f"Feasibility of the reference over {report.duration:g} s", title_justify="left")
-    for col in ("joint", "requirement", "needed", "allowed", "headroom", "worst t [s]", ""):
-        table.add_column(escape(col), justify="right" if col in ("headroom", "worst t [s]") else "left", no_wrap=True)
+    table = Table(
+        title=f"Feasibility of the reference over {report.duration:g} s", title_justify="left", box=box.SIMPLE_HEAD
+    )
+    for col in ("joint", "requirement", "min", "max", "limits", "headroom", "worst t"):
+        table.add_column(escape(col), justify="left" if col in ("joint", "requirement", "limits") else "right")
     for c in report.checks:
         scale, unit = _DISPLAY_UNITS.get(c.unit, (1.0, c.unit))
+        room = fmt(c.headroom, scale)
         table.add_row(
             c.joint,
             escape(f"{c.quantity} [{unit}]"),
-            f"{fmt(c.needed_min, scale)} .. {fmt(c.needed_max, scale)}",
-            f"{fmt(c.allowed_min, scale)} .. {fmt(c.allowed_max, scale)}",
-            fmt(c.headroom, scale),
+            fmt(c.needed_min, scale),
+            fmt(c.needed_max, scale),
+            f"{fmt(c.allowed_min, scale)}..{fmt(c.allowed_max, scale)}",
+            f"[green]{room}[/green]" if c.ok else f"[bold red]{room} !![/bold red]",
             f"{c.worst_time:.2f}",
-            "[green]ok[/green]" if c.ok else "[bold red]VIOLATED[/bold red]",
         )
     console.print(table)
 
@@ -103,8 +107,12 @@ def cmd_simulate(args: argparse.Namespace, console) -> int:  # type: ignore[no-u
     _run_check(cfg, args.duration, console, quiet_ok=True)
     out = _fresh_dir(args.output or _default_output("sim"))
     with Progress(
-        TextColumn("simulating"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s sim time"),
-        TimeRemainingColumn(), console=console, transient=True,
+        TextColumn("simulating"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.1f} s sim time"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
     ) as progress:
         task = progress.add_task("sim", total=args.duration)
         trace = simulate(cfg, args.duration, lambda done, total: progress.update(task, completed=done * cfg.model.dt))
@@ -131,13 +139,16 @@ def _print_summary(summary: dict, console) -> None:  # type: ignore[no-untyped-d
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="hydraulic-ftc", description=DESCRIPTION, epilog=EPILOG,
+        prog="hydraulic-ftc",
+        description=DESCRIPTION,
+        epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     check = sub.add_parser(
-        "check", help="is the reference feasible for the arm? (forces, pressures, valve, stroke, singularities)",
+        "check",
+        help="is the reference feasible for the arm? (forces, pressures, valve, stroke, singularities)",
         description="Evaluate the reference over [0, DURATION] by inverse dynamics: the cylinder forces and "
         "chamber pressures it needs, the spool opening for its flow, the piston stroke it uses and its distance "
         "to the Jacobian singularities. Exits 1 with an explanation when any is out of range.",
@@ -147,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=cmd_check)
 
     sim = sub.add_parser(
-        "simulate", help="offline closed-loop simulation: bag, figures and summary in a run directory",
+        "simulate",
+        help="offline closed-loop simulation: bag, figures and summary in a run directory",
         description="Run plant, observer, trajectory and controller in one process, in the node graph's order of "
         "operations, after the feasibility check. Writes DIR/bag (rosbag2, MCAP), DIR/figures (the paper's "
         "Figures 3-7), DIR/summary.json and a copy of the parameters. Exits 1 if a fault occurred.",
@@ -163,7 +175,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rich.console import Console
 
     args = build_parser().parse_args(argv)
-    console = Console(stderr=False)
+    # Piped output keeps whole table rows rather than wrapping them at 80 columns.
+    console = Console() if sys.stdout.isatty() else Console(width=120)
     if getattr(args, "duration", 1.0) <= 0:
         print(f"ERROR: --duration must be positive, not {args.duration}", file=sys.stderr)
         return 2

@@ -8,13 +8,13 @@ from typing import Any
 
 import numpy as np
 
-from hydraulic_ftc.arm import Array, ArmModel
+from hydraulic_ftc.arm import ArmModel, Array
 from hydraulic_ftc.controller import FtcGains, lemma2_exponents
 from hydraulic_ftc.errors import ParameterError
 from hydraulic_ftc.hydraulics import HydraulicParams, chamber_volumes, split_force
 from hydraulic_ftc.observer import ObserverGains
-from hydraulic_ftc.params import COMMON, CONTROLLER, OBSERVER, PLANT, TRAJECTORY, resolve
-from hydraulic_ftc.params_file import node_values, read_params_file
+from hydraulic_ftc.params import COMMON, CONTROLLER, NODE_SPECS, OBSERVER, PLANT, TRAJECTORY, resolve
+from hydraulic_ftc.params_file import WILDCARD, node_values, read_params_file
 from hydraulic_ftc.plant import ValveParams, pack_state
 from hydraulic_ftc.trajectory import (
     SineParams,
@@ -114,7 +114,7 @@ def build_plant(model: ModelConfig, values: dict[str, Any]) -> PlantConfig:
     V1, V2 = model.volumes(q0)
     if np.any(V1 <= 0) or np.any(V2 <= 0):
         raise ParameterError(
-            "initial_positions",
+            "plant_simulator.initial_positions",
             values["initial_positions"],
             f"puts a cylinder outside its stroke (V1 = {V1}, V2 = {V2} m^3 with neutral_positions "
             f"{model.neutral_positions.tolist()})",
@@ -122,7 +122,9 @@ def build_plant(model: ModelConfig, values: dict[str, Any]) -> PlantConfig:
     explicit = values["initial_pressures"]
     if explicit:
         if len(explicit) != 2 * n:
-            raise ParameterError("plant_simulator.initial_pressures", explicit, f"must have {2 * n} elements: P1 per joint, then P2")
+            raise ParameterError(
+                "plant_simulator.initial_pressures", explicit, f"must have {2 * n} elements: P1 per joint, then P2"
+            )
         P = np.asarray(explicit, dtype=np.float64)
         P1, P2 = P[:n], P[n:]
         name = "initial_pressures"
@@ -171,21 +173,50 @@ def build_observer(values: dict[str, Any]) -> ObserverConfig:
 def build_trajectory(values: dict[str, Any], n: int) -> Trajectory:
     if values["kind"] == "sine":
         return SineTrajectory(
-            SineParams(*(_vector(f"trajectory_generator.{f}", values[f], n) for f in ("center", "amplitude", "angular_frequency", "phase")))
+            SineParams(
+                *(
+                    _vector(f"trajectory_generator.{f}", values[f], n)
+                    for f in ("center", "amplitude", "angular_frequency", "phase")
+                )
+            )
         )
     flat = values["waypoints"]
     if len(flat) < 2 * n or len(flat) % n:
-        raise ParameterError("trajectory_generator.waypoints", flat, f"must hold at least two waypoints of {n} angles each")
+        raise ParameterError(
+            "trajectory_generator.waypoints", flat, f"must hold at least two waypoints of {n} angles each"
+        )
     waypoints = np.asarray(flat, dtype=np.float64).reshape(-1, n)
     durations = values["durations"]
     if len(durations) != len(waypoints) - 1:
-        raise ParameterError("trajectory_generator.durations", durations, f"must have {len(waypoints) - 1} elements, one per move")
+        raise ParameterError(
+            "trajectory_generator.durations", durations, f"must have {len(waypoints) - 1} elements, one per move"
+        )
     return WaypointTrajectory(WaypointParams(waypoints, np.asarray(durations, dtype=np.float64)))
+
+
+def check_sections(sections: dict[str, dict[str, Any]]) -> None:
+    """Refuse unknown node sections, and shared parameters set for one node only.
+
+    A shared value (arm, hydraulics, valve, rate) set in one node's section would
+    give that node a different model from the others; it belongs under ``/**``.
+    """
+    shared = {s.name for s in COMMON}
+    for node, values in sections.items():
+        if node == WILDCARD:
+            continue
+        if node not in NODE_SPECS:
+            raise ParameterError(node, "section", f"is not a node of this package ({', '.join(NODE_SPECS)} or /**)")
+        for name, value in values.items():
+            if name in shared:
+                raise ParameterError(
+                    f"{node}.{name}", value, "is shared by every node: set it under /** so all nodes run one model"
+                )
 
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a params file; the first bad value raises ParameterError."""
     sections = read_params_file(path)
+    check_sections(sections)
 
     def checked(node: str, specs: tuple) -> dict[str, Any]:
         return resolve(specs, node_values(sections, node), node)

@@ -105,19 +105,23 @@ def ftc_law(
     """
     n = q.shape[0]
     zero = np.zeros(n)
+    e1 = q - ref[0]
+    e2 = qd - ref[1]
+    inputs_finite = np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(ref))
+    if not (inputs_finite and np.all(np.isfinite(P1)) and np.all(np.isfinite(P2))):
+        return zero, zero, e1, e2, zero, zero, NON_FINITE
     M, c, G, yL, J = arm_dynamics(ap, q, qd)
+    for i in range(n):
+        # "not >=" also catches a nan/inf J, e.g. a cylinder of zero length at q2 = pi when a21 = a22.
+        if not abs(J[i, i]) >= gains.j_min or not np.isfinite(J[i, i]):
+            return zero, zero, e1, e2, zero, zero, SINGULAR_JACOBIAN
     dM, dc_dq, dc_dqd, dG, dJ = arm_derivatives(ap, q, qd)
     F = hp.A1 * P1 - hp.A2 * P2
     qdd = solve(M, rmatvec(J, F) - c - G)
-    e1 = q - ref[0]
-    e2 = qd - ref[1]
     xi = qdd - ref[2]
     v = -gains.k1 * sig(e1, gains.a1) - gains.k2 * sig(e2, gains.a2) - gains.k3 * sig(xi, gains.a3)
-    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(P1)) and np.all(np.isfinite(P2))):
+    if not np.all(np.isfinite(v)):
         return zero, zero, e1, e2, xi, v, NON_FINITE
-    for i in range(n):
-        if abs(J[i, i]) < gains.j_min:
-            return zero, zero, e1, e2, xi, v, SINGULAR_JACOBIAN
     V1, V2 = chamber_volumes(yL - yL_ref, hp)
     for i in range(n):
         if V1[i] <= 0.0 or V2[i] <= 0.0:

@@ -74,7 +74,7 @@ def check_feasibility(cfg: Config, duration: float, min_jacobian: float | None =
     m = cfg.model
     arm, hp, n = m.arm, m.hp, m.n
     j_min = cfg.controller.gains.j_min if min_jacobian is None else min_jacobian
-    N = max(int(round(duration / m.dt)), 1)
+    N = max(round(duration / m.dt), 1)
     t = np.arange(N) * m.dt
     refs = cfg.trajectory.samples(t)
     F = np.empty((N, n))
@@ -103,13 +103,13 @@ def check_feasibility(cfg: Config, duration: float, min_jacobian: float | None =
     for i, name in enumerate(arm.joint_names):
         report.checks.extend(
             [
-                _check(name, "cylinder force", "N", F[:, i], F_lo, F_hi, t),
-                _check(name, "P1, balanced split", "Pa", P1[:, i], hp.Pr, hp.Ps, t),
-                _check(name, "P2, balanced split", "Pa", P2[:, i], hp.Pr, hp.Ps, t),
-                _check(name, "spool opening for flow", "m", xs_needed[:, i], -np.inf, m.vp.xs_max, t),
-                _check(name, "stroke from neutral", "m", y[:, i], y_lo, y_hi, t),
+                _check(name, "force", "N", F[:, i], F_lo, F_hi, t),
+                _check(name, "P1 balanced", "Pa", P1[:, i], hp.Pr, hp.Ps, t),
+                _check(name, "P2 balanced", "Pa", P2[:, i], hp.Pr, hp.Ps, t),
+                _check(name, "spool for flow", "m", xs_needed[:, i], -np.inf, m.vp.xs_max, t),
+                _check(name, "stroke", "m", y[:, i], y_lo, y_hi, t),
                 _check(name, "|J_ii|", "m/rad", np.abs(Jd[:, i]), j_min, np.inf, t),
-                _check(name, "angle to singularity", "rad", angle[:, i], 0.0, np.inf, t),
+                _check(name, "to singularity", "rad", angle[:, i], 0.0, np.inf, t),
             ]
         )
     return report

@@ -1,25 +1,35 @@
-"""PNG figures of one run, laid out like Figures 3-7 of the paper.
+"""PNG figures of one run, laid out like Figures 3-7 of the paper (one column per link).
 
-Every figure has one column per link. Errors are on the TRUE plant state
-(the observer's own figure shows how far its estimate is from it). Samples
-are plotted as they are: Agg's path simplification keeps the line's extremes,
-so chattering at the control rate stays visible. Controller faults are shaded
-red and a plant fault is a red vertical line in every panel.
+Errors are taken on the TRUE plant state; Figure 4 shows how far the
+observer's estimate is from it. Every sample is plotted: Agg's path
+simplification keeps each pixel column's extremes, so chattering at the
+control rate stays visible. Samples with a controller fault are shaded red;
+a plant fault (the end of the valid data) is a red vertical line.
+
+Speed: matplotlib's automatic layout (tight bounding boxes for titles and
+axis labels, mathtext tick labels on log axes, many ticks) costs more than
+drawing 20 000-sample lines, so titles, labels and tick counts are fixed
+here, and on a machine with two or more cores the figures are drawn by two
+forked processes.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import threading
+import time
+import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hydraulic_ftc.metrics import DEFAULT_BAND_RAD, duration_s, fault_events, observer_errors, settling_times
-from hydraulic_ftc.metrics import tracking_errors
+from hydraulic_ftc.metrics import DEFAULT_BAND_RAD, duration_s, observer_errors, settling_times, tracking_errors
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
     from hydraulic_ftc.arm import Array
     from hydraulic_ftc.config import Config
@@ -34,87 +44,154 @@ FIGURE_FILES = (
 )
 DPI = 100
 LINK_COLORS = ("#1f5fa8", "#c8501e", "#2a8a3e", "#7b3fa0")
-REF_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 1.0}
-_ORDINAL = ("first", "second", "third", "fourth", "fifth", "sixth")
-# Below this, |e1| is at the floating-point noise of q - q_d, and a log axis would otherwise stretch to 0.
-_LOG_FLOOR = 1e-12
+REF_STYLE: dict[str, Any] = {"color": "0.3", "linestyle": "--", "linewidth": 1.0}
+FAULT_COLOR = "#d62728"
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+# |e1| is plotted on a log axis; exact zeros would otherwise be dropped from the line.
+_LOG_FLOOR = 1e-15
+# Fixed label offsets from the axes edge [in]: room for tick labels of up to five characters at 8.5 pt.
+_YLABEL_OFFSET_IN = 0.56
+_XLABEL_OFFSET_IN = 0.27
 
 
 def _color(j: int) -> str:
     return LINK_COLORS[j % len(LINK_COLORS)]
 
 
-def _link(j: int) -> str:
-    return f"the {_ORDINAL[j]} link" if j < len(_ORDINAL) else f"link {j + 1}"
+def _pow10(e: int) -> str:
+    """10ⁿ in Unicode superscripts (mathtext would triple the cost of a log panel)."""
+    return f"10{str(e).translate(_SUPERSCRIPT)}"
 
 
-def _new_figure(rows: int, cols: int, height_per_row: float, title: str) -> tuple[Figure, Array]:
-    """A Figure with an Agg canvas and a (rows, cols) grid of axes sharing the time axis."""
-    # Imported here so that importing hydraulic_ftc.figures (e.g. by the CLI's --help) stays cheap.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(5.0 * cols + 0.6, height_per_row * rows + 0.9), dpi=DPI)
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, cols, sharex=True, squeeze=False)
-    top = 1.0 - 0.62 / fig.get_figheight()
-    bottom = 0.55 / fig.get_figheight()
-    fig.subplots_adjust(left=0.09 if cols > 1 else 0.13, right=0.985, top=top, bottom=bottom, hspace=0.42, wspace=0.2)
-    fig.suptitle(title, fontsize=12, fontweight="bold")
-    return fig, axes
-
-
-def _finish(fig: Figure, axes: Array, trace: Trace, path: Path) -> Path:
-    """Common decoration (grid, time axis, faults) and save."""
-    T = duration_s(trace)
-    events = fault_events(trace)
-    for ax in axes.flat:
-        ax.grid(True, linewidth=0.5, alpha=0.5)
-        ax.set_xlim(0.0, T)
-        ax.tick_params(labelsize=8.5)
-        ax.yaxis.get_offset_text().set_fontsize(8)
-        for e in events:
-            if e["source"] == "controller":
-                ax.axvspan(e["start_s"], e["end_s"], color="red", alpha=0.15, linewidth=0)
-            else:
-                ax.axvline(e["time_s"], color="red", linewidth=1.2)
-    for ax in axes[-1]:
-        ax.set_xlabel("time t [s]", fontsize=9)
-        ax.xaxis.set_label_coords(0.5, -0.2 if axes.shape[0] > 1 else -0.16)
-    if any(e["source"] == "plant" for e in events):
-        fig.text(0.99, 0.005, f"plant fault at t = {trace.t[trace.n_ok]:.3f} s: rest of run not valid",
-                 ha="right", va="bottom", fontsize=8, color="red")
-    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": 1})
-    return path
-
-
-_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
-
-
-def _power_of_ten(x: float, _pos: int | None = None) -> str:
-    """Tick label 10ⁿ in Unicode: mathtext ($10^{n}$, matplotlib's default) triples the cost of a log panel."""
+def _decade_label(x: float, _pos: int | None = None) -> str:
     if not x > 0.0:
         return ""
-    e = int(round(np.log10(x)))
-    return f"10{str(e).translate(_SUPERSCRIPT)}" if np.isclose(x, 10.0**e) else ""
+    e = round(float(np.log10(x)))
+    return _pow10(e) if np.isclose(x, 10.0**e) else ""
 
 
-def _log_axis(ax: Axes) -> None:
-    """Log y axis with decade ticks labelled in Unicode and unlabelled minor ticks."""
-    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+def _scale(y: Array) -> tuple[float, str]:
+    """A factor 10^-e bringing ``y`` to 1..1000, and the unit prefix "10ᵉ " for the axis label.
 
-    ax.set_yscale("log")
-    ax.yaxis.set_major_locator(LogLocator(base=10.0, numticks=7))
-    ax.yaxis.set_major_formatter(FuncFormatter(_power_of_ten))
-    ax.yaxis.set_minor_formatter(NullFormatter())
+    Values as small as observer errors (1e-9 rad) would otherwise get an offset text
+    ("1e-9") that sits on the panel title.
+    """
+    finite = np.abs(y[np.isfinite(y)])
+    peak = float(finite.max()) if finite.size else 0.0
+    if peak == 0.0 or 1e-2 <= peak < 1e4:
+        return 1.0, ""
+    e = int(np.floor(np.log10(peak)))
+    return 10.0**-e, f"{_pow10(e)} "
 
 
-def _panel(ax: Axes, letter: str, text: str, ylabel: str) -> None:
-    # A fixed title height and label position skip matplotlib's tight-bbox search for them, which costs more
-    # than drawing the data; panels carry no top ticks and their tick labels are short, so nothing overlaps.
-    ax.set_title(f"({letter}) {text}", fontsize=9.5, loc="left", y=1.0)
+def _has_faults(trace: Trace) -> bool:
+    return trace.n_ok < trace.t.shape[0] or bool(np.any(trace.ctrl_status[: trace.n_ok] != 0))
+
+
+class _Sheet:
+    """One Figure and one grid of axes, redrawn for each of the five figures of a run.
+
+    Building axes and their Tick objects is half the cost of a figure; reusing
+    them halves it. Each figure uses the first ``rows`` rows of the grid; the
+    others are hidden. All layout is fixed in inches, so nothing depends on
+    what the previous figure drew.
+    """
+
+    def __init__(self, cols: int, max_rows: int = 3) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.ticker import MaxNLocator
+        from matplotlib.transforms import ScaledTranslation
+
+        self.fig = Figure(dpi=DPI)
+        FigureCanvasAgg(self.fig)
+        self.grid = self.fig.subplots(max_rows, cols, sharex=True, squeeze=False)
+        self.title = self.fig.suptitle("", fontsize=12, fontweight="bold", va="top")
+        self.note = self.fig.text(0.5, 0.0, "", ha="center", va="bottom", fontsize=8.5, color=FAULT_COLOR)
+        # The axes share one x ticker, so setting it once sets it everywhere.
+        self.grid[0, 0].xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+        yshift = ScaledTranslation(-_YLABEL_OFFSET_IN, 0.0, self.fig.dpi_scale_trans)
+        xshift = ScaledTranslation(0.0, -_XLABEL_OFFSET_IN, self.fig.dpi_scale_trans)
+        for ax in self.grid.flat:
+            ax.yaxis.set_label_coords(0.0, 0.5, transform=ax.transAxes + yshift)
+            ax.xaxis.set_label_coords(0.5, 0.0, transform=ax.transAxes + xshift)
+            ax.tick_params(labelsize=8.5)
+            ax.grid(True, linewidth=0.5, alpha=0.45)
+
+    def start(self, trace: Trace, rows: int, height_per_row: float, title: str) -> Array:
+        """Clear and lay out the first ``rows`` rows for a new figure; returns them, (rows, cols).
+
+        A run with faults gets a strip at the bottom for the note that explains the red marks.
+        """
+        cols = self.grid.shape[1]
+        note = 0.22 if _has_faults(trace) else 0.0
+        W, H = 5.0 * cols + 0.5, height_per_row * rows + 0.95 + note
+        left, right, top, bottom, wspace, hspace = 0.85, 0.15, 0.6, 0.5 + note, 0.21, 0.36
+        w = (W - left - right) / (cols + wspace * (cols - 1))
+        h = (H - top - bottom) / (rows + hspace * (rows - 1))
+        self.fig.set_size_inches(W, H)
+        self.title.set_text(title)
+        self.title.set_position((0.5, 1.0 - 0.1 / H))
+        self.note.set_text("")
+        self.note.set_position((0.5, 0.06 / H))
+        for (r, c), ax in np.ndenumerate(self.grid):
+            ax.set_visible(r < rows)
+            if r >= rows:
+                continue
+            for artist in (*ax.lines, *ax.texts, *ax.collections, *ax.patches):
+                artist.remove()
+            # With no artists left this empties the data limits; they would otherwise keep the last figure's.
+            ax.relim()
+            ax.set_title("", loc="right")
+            if ax.get_yscale() != "linear":
+                ax.set_yscale("linear")
+            ax.set_autoscaley_on(True)
+            x0 = left + c * w * (1.0 + wspace)
+            y0 = H - top - (r + 1) * h - r * h * hspace
+            ax.set_position((x0 / W, y0 / H, w / W, h / H))
+            bottom_row = r == rows - 1
+            ax.xaxis.set_tick_params(labelbottom=bottom_row)
+            ax.set_xlabel("time t [s]" if bottom_row else "", fontsize=9)
+        return self.grid[:rows]
+
+
+def _panel(ax: Axes, letter: str, title: str, ylabel: str, log: bool = False) -> None:
+    """Title, y label and ticks of one panel, all placed without matplotlib's bounding-box searches."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator
+
+    ax.set_title(f"({letter}) {title}", fontsize=9.5, loc="left", y=1.0, pad=4.0)
     ax.set_ylabel(ylabel, fontsize=9)
-    ax.yaxis.set_label_coords(-0.115, 0.5)
+    if log:
+        ax.set_yscale("log")
+        ax.yaxis.set_major_locator(LogLocator(base=10.0, numticks=6))
+        ax.yaxis.set_major_formatter(FuncFormatter(_decade_label))
+        # Minor ticks would be 8 per decade over 6-9 decades, each a costly Tick object, for little information.
+        ax.yaxis.set_minor_locator(NullLocator())
+    else:
+        ax.yaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
+        ax.ticklabel_format(axis="y", useOffset=False, style="plain")
+
+
+def _finish(sheet: _Sheet, axes: Array, trace: Trace, path: Path) -> Path:
+    """Time axis, fault marks, save."""
+    T = duration_s(trace)
+    bad = np.asarray(trace.ctrl_status[: trace.n_ok]) != 0
+    t = trace.t[: trace.n_ok]
+    for ax in axes.flat:
+        ax.set_xlim(0.0, T)
+        if bad.any():
+            ax.fill_between(t, 0.0, 1.0, where=bad, step="post", color=FAULT_COLOR, alpha=0.18, linewidth=0,
+                            transform=ax.get_xaxis_transform())
+        if trace.n_ok < trace.t.shape[0]:
+            ax.axvline(trace.t[trace.n_ok], color=FAULT_COLOR, linewidth=1.3)
+    notes = []
+    if bad.any():
+        notes.append(f"shaded: controller fault ({int(bad.sum())} samples)")
+    if trace.n_ok < trace.t.shape[0]:
+        notes.append(f"red line: plant fault at t = {trace.t[trace.n_ok]:.3f} s, no valid data after it")
+    sheet.note.set_text("; ".join(notes))
+    sheet.fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": 1})
+    return path
 
 
 def _letters(rows: int, cols: int) -> Array:
@@ -122,132 +199,217 @@ def _letters(rows: int, cols: int) -> Array:
     return np.array([chr(ord("a") + i) for i in range(rows * cols)]).reshape(rows, cols)
 
 
-def fig3_tracking_errors(trace: Trace, path: Path, band_rad: float = DEFAULT_BAND_RAD) -> Path:
-    """e1 [rad], e2 [rad/s] and |e1| on a log axis with the settling band and time."""
+def _ref_line(ax: Axes, y: float, text: str, above: bool = True, right: bool = False) -> None:
+    """A dashed horizontal reference line with a small label at one end (cheaper than a legend)."""
+    ax.axhline(y, **REF_STYLE)
+    ax.text(0.992 if right else 0.008, y, text, transform=ax.get_yaxis_transform(), fontsize=7.5, color="0.25",
+            va="bottom" if above else "top", ha="right" if right else "left")
+
+
+def _fig3_tracking_errors(
+    sheet: _Sheet, trace: Trace, cfg: Config, path: Path, band_rad: float = DEFAULT_BAND_RAD
+) -> Path:
+    """e1 = q - q_d [rad], e2 = qd - dq_d [rad/s], and |e1| on a log axis with the settling band and time."""
     n, k = trace.n, trace.n_ok
     t = trace.t[:k]
-    e1, e2 = (e[:k] for e in tracking_errors(trace))
-    ts = settling_times(trace.t, tracking_errors(trace)[0], band_rad)
-    fig, axes = _new_figure(3, n, 2.3, "Figure 3: tracking errors (true state)")
+    e1_all, e2_all = tracking_errors(trace)
+    e1, e2 = e1_all[:k], e2_all[:k]
+    ts = settling_times(trace.t, e1_all, band_rad)
+    axes = sheet.start(trace, 3, 2.2, "Figure 3: tracking errors (true state)")
     letters = _letters(3, n)
     for j in range(n):
         c = _color(j)
-        ax = axes[0, j]
-        ax.plot(t, e1[:, j], color=c, linewidth=0.9)
-        ax.axhline(0.0, color="0.6", linewidth=0.6)
-        _panel(ax, letters[0, j], f"position error of {_link(j)}, e1 = q - q_d", "e1 [rad]")
-        ax = axes[1, j]
-        ax.plot(t, e2[:, j], color=c, linewidth=0.9)
-        ax.axhline(0.0, color="0.6", linewidth=0.6)
-        _panel(ax, letters[1, j], f"velocity error of {_link(j)}, e2 = q' - q_d'", "e2 [rad/s]")
+        for row, (y, name, what, unit) in enumerate(
+            ((e1[:, j], "e1 = q − q_d", "position", "rad"), (e2[:, j], "e2 = q' − q_d'", "velocity", "rad/s"))
+        ):
+            ax = axes[row, j]
+            s, prefix = _scale(y)
+            ax.plot(t, y * s, color=c, linewidth=0.9)
+            ax.axhline(0.0, color="0.55", linewidth=0.6)
+            _panel(ax, letters[row, j], f"{what} tracking error of link {j + 1}", f"{name} [{prefix}{unit}]")
         ax = axes[2, j]
-        _log_axis(ax)
-        ax.plot(t, np.maximum(np.abs(e1[:, j]), _LOG_FLOOR), color=c, linewidth=0.9)
-        ax.axhline(band_rad, label=f"band {band_rad:g} rad", **REF_STYLE)
+        _panel(ax, letters[2, j], f"|e1| of link {j + 1}, log scale", "|e1| [rad]", log=True)
+        a = np.abs(e1[:, j])
+        ax.plot(t, np.maximum(a, _LOG_FLOOR), color=c, linewidth=0.9)
+        # Labelled at the right, where a settled error lies below the band and leaves room above it.
+        _ref_line(ax, band_rad, f"band {band_rad:g} rad", right=True)
         if ts[j] is not None:
-            ax.axvline(ts[j], color="0.2", linestyle=":", linewidth=1.2, label=f"settled t = {ts[j]:.2f} s")
+            ax.axvline(ts[j], color="0.15", linestyle=":", linewidth=1.2)
+            ax.text(ts[j], 0.96, f" settled t = {ts[j]:.2f} s", transform=ax.get_xaxis_transform(), fontsize=8,
+                    va="top", ha="left", color="0.15")
         else:
-            ax.plot([], [], " ", label="not settled")
-        finite = np.abs(e1[:, j])[np.isfinite(e1[:, j])]
-        if finite.size:
-            lo = max(np.min(finite[finite > 0], initial=band_rad), _LOG_FLOOR)
-            ax.set_ylim(min(lo, band_rad) / 3.0, max(np.max(finite), band_rad) * 3.0)
-        ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
-        _panel(ax, letters[2, j], f"|e1| of {_link(j)}, log scale", "|e1| [rad]")
-    return _finish(fig, axes, trace, path)
+            ax.text(0.99, 0.96, f"not settled within {band_rad:g} rad", transform=ax.transAxes, fontsize=8,
+                    va="top", ha="right", color=FAULT_COLOR)
+        a = a[np.isfinite(a) & (a > 0.0)]
+        if a.size:
+            # Zero crossings dip to 1e-12 and below; six decades under the band is as deep as is informative.
+            ax.set_ylim(max(float(a.min()) / 3.0, band_rad * 1e-6), max(float(a.max()), band_rad) * 4.0)
+    return _finish(sheet, axes, trace, path)
 
 
-def fig4_observer_errors(trace: Trace, path: Path) -> Path:
-    """x1h - q [rad] and x2h - qd [rad/s] per link."""
+def _fig4_observer_errors(sheet: _Sheet, trace: Trace, cfg: Config, path: Path) -> Path:
+    """Observation errors x1h - q [rad] and x2h - qd [rad/s] per link."""
     n, k = trace.n, trace.n_ok
     t = trace.t[:k]
     w1, w2 = (w[:k] for w in observer_errors(trace))
-    fig, axes = _new_figure(2, n, 2.5, "Figure 4: observation errors of observer (17)")
+    axes = sheet.start(trace, 2, 2.5, "Figure 4: observation errors of observer (17)")
     letters = _letters(2, n)
     for j in range(n):
-        c = _color(j)
-        axes[0, j].plot(t, w1[:, j], color=c, linewidth=0.9)
-        _panel(axes[0, j], letters[0, j], f"x1 error of {_link(j)}, x̂1 - q", "x̂1 - q [rad]")
-        axes[1, j].plot(t, w2[:, j], color=c, linewidth=0.9)
-        _panel(axes[1, j], letters[1, j], f"x2 error of {_link(j)}, x̂2 - q'", "x̂2 - q' [rad/s]")
-        for ax in axes[:, j]:
-            ax.axhline(0.0, color="0.6", linewidth=0.6)
-    return _finish(fig, axes, trace, path)
+        for row, (y, name, unit, what) in enumerate(
+            ((w1[:, j], "x̂1 − q", "rad", "angle"), (w2[:, j], "x̂2 − q'", "rad/s", "velocity"))
+        ):
+            ax = axes[row, j]
+            s, prefix = _scale(y)
+            ax.plot(t, y * s, color=_color(j), linewidth=0.9)
+            ax.axhline(0.0, color="0.55", linewidth=0.6)
+            _panel(ax, letters[row, j], f"{what} observation error of link {j + 1}", f"{name} [{prefix}{unit}]")
+    return _finish(sheet, axes, trace, path)
 
 
-def fig5_chamber_pressures(trace: Trace, cfg: Config, path: Path) -> Path:
-    """P1 (forward) and P2 (return) per actuator [MPa], with Ps and Pr dashed."""
+def _fig5_chamber_pressures(sheet: _Sheet, trace: Trace, cfg: Config, path: Path) -> Path:
+    """Forward (P1) and return (P2) chamber pressures per actuator [MPa], with Ps and Pr dashed."""
     n, k = trace.n, trace.n_ok
     t = trace.t[:k]
     hp = cfg.model.hp
     Ps, Pr = hp.Ps * 1e-6, hp.Pr * 1e-6
-    fig, axes = _new_figure(2, n, 2.5, "Figure 5: pressures in the cylinders")
+    axes = sheet.start(trace, 2, 2.5, "Figure 5: pressures in the cylinders")
     letters = _letters(2, n)
     for j in range(n):
-        c = _color(j)
-        for row, (offset, name, what) in enumerate(((2, "P1", "forward"), (3, "P2", "return"))):
+        for row, (block, name, what) in enumerate(((2, "P1", "forward"), (3, "P2", "return"))):
             ax = axes[row, j]
-            ax.plot(t, trace.state[:k, offset * n + j] * 1e-6, color=c, linewidth=0.9, label=name)
-            ax.axhline(Ps, label=f"Ps = {Ps:.2f} MPa", **REF_STYLE)
-            ax.axhline(Pr, label=f"Pr = {Pr:.2f} MPa", **{**REF_STYLE, "linestyle": "-."})
-            ax.set_ylim(Pr - 0.06 * (Ps - Pr), Ps + 0.1 * (Ps - Pr))
-            ax.legend(loc="center right", fontsize=7.5, framealpha=0.85, ncol=3)
-            _panel(ax, letters[row, j], f"{what} pressure {name} in the {_ORDINAL[j]} actuator"
-                   if j < len(_ORDINAL) else f"{what} pressure {name}, actuator {j + 1}", f"{name} [MPa]")
-    return _finish(fig, axes, trace, path)
+            ax.plot(t, trace.state[:k, block * n + j] * 1e-6, color=_color(j), linewidth=0.9)
+            _ref_line(ax, Ps, f"Ps = {Ps:.2f} MPa")
+            _ref_line(ax, Pr, f"Pr = {Pr:.2f} MPa")
+            ax.set_ylim(Pr - 0.05 * (Ps - Pr), Ps + 0.14 * (Ps - Pr))
+            _panel(ax, letters[row, j], f"{what} pressure {name} in actuator {j + 1}", f"{name} [MPa]")
+    return _finish(sheet, axes, trace, path)
 
 
-def fig6_joint_torques(trace: Trace, path: Path) -> Path:
-    """tau = J^T (A1 P1 - A2 P2) per link [kN m]."""
+def _fig6_joint_torques(sheet: _Sheet, trace: Trace, cfg: Config, path: Path) -> Path:
+    """Joint torques tau = J^T (A1 P1 - A2 P2) per link [kN m]."""
     n, k = trace.n, trace.n_ok
     t = trace.t[:k]
-    fig, axes = _new_figure(1, n, 2.9, "Figure 6: joint torques τ = Jᵀ(A1 P1 - A2 P2)")
+    axes = sheet.start(trace, 1, 2.8, "Figure 6: joint torques τ = Jᵀ (A1 P1 − A2 P2)")
     letters = _letters(1, n)
     for j in range(n):
         axes[0, j].plot(t, trace.tau[:k, j] * 1e-3, color=_color(j), linewidth=0.9)
-        _panel(axes[0, j], letters[0, j], f"joint torque of {_link(j)}", "τ [kN·m]")
-    return _finish(fig, axes, trace, path)
+        _panel(axes[0, j], letters[0, j], f"joint torque of link {j + 1}", "τ [kN·m]")
+    return _finish(sheet, axes, trace, path)
 
 
-def fig7_spool_displacements(trace: Trace, cfg: Config, path: Path) -> Path:
-    """Spool displacement xs [mm] with the ±xs_max travel limits dashed."""
+def _fig7_spool_displacements(sheet: _Sheet, trace: Trace, cfg: Config, path: Path) -> Path:
+    """Spool displacements xs [mm] with the ±xs_max travel limits dashed."""
     n, k = trace.n, trace.n_ok
     t = trace.t[:k]
     lim = cfg.model.vp.xs_max * 1e3
-    fig, axes = _new_figure(1, n, 2.9, "Figure 7: servo-valve (spool) displacements")
+    axes = sheet.start(trace, 1, 2.8, "Figure 7: servo-valve spool displacements")
     letters = _letters(1, n)
     for j in range(n):
         ax = axes[0, j]
         xs = trace.state[:k, 4 * n + j] * 1e3
-        ax.plot(t, xs, color=_color(j), linewidth=0.9, label="xs")
-        ax.axhline(lim, label=f"±xs_max = ±{lim:g} mm", **REF_STYLE)
-        ax.axhline(-lim, **REF_STYLE)
-        peak = float(np.nanmax(np.abs(xs))) if np.isfinite(xs).any() else 0.0
-        # A valve that uses a few percent of its travel would be a flat line at full scale: zoom on the data
-        # and say where the limits are instead.
-        if 0.0 < peak < 0.3 * lim:
+        ax.plot(t, xs, color=_color(j), linewidth=0.9)
+        _ref_line(ax, lim, f"+xs_max = {lim:g} mm", above=False)
+        _ref_line(ax, -lim, f"−xs_max = −{lim:g} mm")
+        finite = np.abs(xs[np.isfinite(xs)])
+        peak = float(finite.max()) if finite.size else 0.0
+        if 0.0 < peak < 0.25 * lim:
+            # At full scale a valve using a few percent of its travel is a flat line: zoom, and say so.
             ax.set_ylim(-1.15 * peak, 1.15 * peak)
-            ax.text(0.99, 0.03, f"limits ±{lim:g} mm off scale; peak |xs| = {peak:.3g} mm ({100 * peak / lim:.2g} %)",
-                    transform=ax.transAxes, ha="right", va="bottom", fontsize=7.5, color="0.3")
+            ax.set_title(f"peak {100.0 * peak / lim:.2g} % of the ±{lim:g} mm limit", loc="right",
+                         y=1.0, pad=4.0, fontsize=8, color="0.3")
         else:
-            ax.set_ylim(-1.12 * lim, 1.12 * lim)
-            ax.legend(loc="upper right", fontsize=7.5, framealpha=0.85)
-        _panel(ax, letters[0, j], f"spool displacement of {_link(j)}", "xs [mm]")
-    return _finish(fig, axes, trace, path)
+            ax.set_ylim(-1.15 * lim, 1.15 * lim)
+        _panel(ax, letters[0, j], f"spool displacement of link {j + 1}", "xs [mm]")
+    return _finish(sheet, axes, trace, path)
 
 
-def write_figures(trace: Trace, cfg: Config, outdir: Path, band_rad: float = DEFAULT_BAND_RAD) -> list[Path]:
-    """Write the five PNGs (names in FIGURE_FILES) into ``outdir`` (created if missing); returns their paths.
+_FIGURES: tuple[Callable[..., Path], ...] = (
+    _fig3_tracking_errors,
+    _fig4_observer_errors,
+    _fig5_chamber_pressures,
+    _fig6_joint_torques,
+    _fig7_spool_displacements,
+)
+# Which figures the forked helper draws: about half the drawing time (fig3 costs as much as two others).
+_CHILD_SHARE = (1, 2, 3)
+# How long to wait for the helper beyond the parent's own drawing time, at least: a helper that hangs
+# (a lock copied held by the fork) must not hang the caller; its figures are then drawn here.
+_HELPER_GRACE_S = 10.0
 
-    ``band_rad`` [rad] is the settling band drawn in Figure 3.
+
+def _draw(trace: Trace, cfg: Config, paths: list[Path], band_rad: float, which: tuple[int, ...]) -> None:
+    sheet = _Sheet(trace.n)
+    for i in which:
+        if i == 0:
+            _fig3_tracking_errors(sheet, trace, cfg, paths[0], band_rad)
+        else:
+            _FIGURES[i](sheet, trace, cfg, paths[i])
+
+
+def _child(trace: Trace, cfg: Config, paths: list[Path], band_rad: float, which: tuple[int, ...]) -> None:
+    try:
+        _draw(trace, cfg, paths, band_rad, which)
+    except BaseException:
+        # The parent redraws these figures itself and so raises the real error; no traceback twice.
+        os._exit(1)
+
+
+def _can_fork() -> bool:
+    """Forking is safe only with no other threads (their locks would be copied held) and pays off with 2+ cores."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    return cores >= 2 and threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+
+
+def write_figures(
+    trace: Trace, cfg: Config, outdir: Path, band_rad: float = DEFAULT_BAND_RAD, parallel: bool | None = None
+) -> list[Path]:
+    """Write the five PNGs named in FIGURE_FILES into ``outdir`` (created if missing); return their paths.
+
+    Parameters
+    ----------
+    trace, cfg : the run and its configuration
+    outdir : directory for the PNGs; existing files of the same names are replaced
+    band_rad : settling band drawn in Figure 3 [rad]
+    parallel : draw in two processes (fork); ``None`` does so when it is safe and there are two or more cores
+
+    Notes
+    -----
+    In parallel mode a forked helper draws Figures 4-6 while this process draws 3 and 7. If the
+    helper fails or hangs (it is killed after a grace period), its figures are drawn here, so an
+    error is raised here with its own traceback and the files are always complete.
     """
+    # Imported before any fork so that the helper process inherits it instead of paying for it again.
+    import matplotlib.backends.backend_agg
+    import matplotlib.figure  # noqa: F401
+
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    p3, p4, p5, p6, p7 = (outdir / name for name in FIGURE_FILES)
-    return [
-        fig3_tracking_errors(trace, p3, band_rad),
-        fig4_observer_errors(trace, p4),
-        fig5_chamber_pressures(trace, cfg, p5),
-        fig6_joint_torques(trace, p6),
-        fig7_spool_displacements(trace, cfg, p7),
-    ]
+    paths = [outdir / name for name in FIGURE_FILES]
+    if parallel is None:
+        parallel = _can_fork()
+    if not parallel:
+        _draw(trace, cfg, paths, band_rad, tuple(range(len(paths))))
+        return paths
+    own = tuple(i for i in range(len(paths)) if i not in _CHILD_SHARE)
+    helper = multiprocessing.get_context("fork").Process(
+        target=_child, args=(trace, cfg, paths, band_rad, _CHILD_SHARE), daemon=True
+    )
+    with warnings.catch_warnings():
+        # Python 3.12+ warns on any fork of a process with native threads; here those are BLAS workers,
+        # which are fork-safe, and _can_fork has checked that there are no other Python threads.
+        warnings.filterwarnings("ignore", message=r".*multi-threaded, use of fork\(\)", category=DeprecationWarning)
+        helper.start()
+    started = time.perf_counter()
+    try:
+        _draw(trace, cfg, paths, band_rad, own)
+    finally:
+        helper.join(max(_HELPER_GRACE_S, 10.0 * (time.perf_counter() - started)))
+        if helper.is_alive():
+            helper.kill()
+            helper.join()
+    if helper.exitcode != 0:
+        _draw(trace, cfg, paths, band_rad, _CHILD_SHARE)
+    return paths

@@ -88,8 +88,7 @@ def force_rate_split(
     for i in range(n):
         leak = hp.Ctm * (P1[i] - P2[i])
         drift[i] = -hp.beta_e * (
-            (hp.A1 * hp.A1 / V1[i] + hp.A2 * hp.A2 / V2[i]) * yd[i]
-            + (hp.A1 / V1[i] + hp.A2 / V2[i]) * leak
+            (hp.A1 * hp.A1 / V1[i] + hp.A2 * hp.A2 / V2[i]) * yd[i] + (hp.A1 / V1[i] + hp.A2 / V2[i]) * leak
         )
         phi1, phi2 = orifice_roots(positive[i], P1[i], P2[i], hp)
         b[i] = hp.beta_e * hp.kq * (hp.A1 * phi1 / V1[i] + hp.A2 * phi2 / V2[i])

@@ -53,12 +53,26 @@ def _float(x: Any) -> float | None:
     return x if np.isfinite(x) else None
 
 
+def period_s(trace: Trace) -> float:
+    """Sample period [s] (0 for a single-sample trace)."""
+    stamps = trace.stamps_ns
+    return float(stamps[1] - stamps[0]) / 1e9 if stamps.shape[0] > 1 else 0.0
+
+
 def duration_s(trace: Trace) -> float:
-    """Length of the run [s]: number of samples times the period (the last sample is at duration - dt)."""
-    N = trace.t.shape[0]
-    if N < 2:
-        return 0.0
-    return float(trace.t[-1] + (trace.t[1] - trace.t[0]))
+    """Length of the run [s]: samples times period, so the last sample is at duration - period.
+
+    Taken from the integer stamps, so a 20 s run is 20.0 s, not 20.000000000000004.
+    """
+    stamps = trace.stamps_ns
+    if stamps.shape[0] < 2:
+        return float(trace.t[0]) if trace.t.shape[0] else 0.0
+    return float(stamps[-1] + (stamps[1] - stamps[0])) / 1e9
+
+
+def times_s(trace: Trace) -> Array:
+    """Sample times [s] from the integer stamps: k * period exactly rounded (t = k * 1e-9 * ns is not)."""
+    return trace.stamps_ns / 1e9
 
 
 def tracking_errors(trace: Trace) -> tuple[Array, Array]:
@@ -117,9 +131,9 @@ def _window_stats(mask: Array, e1: Array, e2: Array, w1: Array, w2: Array) -> di
 
 def fault_events(trace: Trace) -> list[dict[str, Any]]:
     """Controller fault runs and plant faults, in time order; see the module docstring for the fields."""
-    t = trace.t
+    t = times_s(trace)
     N = t.shape[0]
-    dt = float(t[1] - t[0]) if N > 1 else 0.0
+    dt = period_s(trace)
     events: list[dict[str, Any]] = []
     # Samples at and after n_ok were never handed to the controller.
     status = np.asarray(trace.ctrl_status[: trace.n_ok])
@@ -127,7 +141,7 @@ def fault_events(trace: Trace) -> list[dict[str, Any]]:
         change = np.flatnonzero(np.diff(status)) + 1
         starts = np.concatenate(([0], change))
         ends = np.concatenate((change, [status.size]))
-        for a, b in zip(starts, ends):
+        for a, b in zip(starts, ends, strict=True):
             code = int(status[a])
             if code != ctl.OK:
                 events.append({
@@ -179,7 +193,7 @@ def summarize(
     if not band_rad > 0.0:
         raise ValueError(f"band_rad = {band_rad!r}: must be > 0")
     n = trace.n
-    t = trace.t
+    t = times_s(trace)
     hp, vp = cfg.model.hp, cfg.model.vp
     T = duration_s(trace)
     e1, e2 = tracking_errors(trace)

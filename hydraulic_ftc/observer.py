@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import numpy as np
-
 from hydraulic_ftc._numba import jit
 from hydraulic_ftc.arm import Array, arm_dynamics
 from hydraulic_ftc.controller import sig

@@ -139,8 +139,23 @@ PLANT: tuple[ParamSpec, ...] = (
 )
 
 CONTROLLER: tuple[ParamSpec, ...] = (
-    ParamSpec("gains", DOUBLE_ARRAY, [4.0, 9.0, 4.5], "k1, k2, k3 of eq. (14); s^3 + k3 s^2 + k2 s + k1 Hurwitz", lo=0.0, open_lo=True),
-    ParamSpec("alpha", DOUBLE, 0.8, "alpha3 of Lemma 2; alpha1, alpha2 follow; 1 is the asymptotic baseline", lo=0.0, hi=1.0, open_lo=True),
+    ParamSpec(
+        "gains",
+        DOUBLE_ARRAY,
+        [4.0, 9.0, 4.5],
+        "k1, k2, k3 of eq. (14); s^3 + k3 s^2 + k2 s + k1 Hurwitz",
+        lo=0.0,
+        open_lo=True,
+    ),
+    ParamSpec(
+        "alpha",
+        DOUBLE,
+        0.8,
+        "alpha3 of Lemma 2; alpha1, alpha2 follow; 1 is the asymptotic baseline",
+        lo=0.0,
+        hi=1.0,
+        open_lo=True,
+    ),
     _positive("min_jacobian", 1.0e-3, "smallest |J_ii| [m/rad] before the controller refuses the posture"),
     _positive("min_input_gain", 1.0, "smallest valve input gain b [N/(s m)] before the controller refuses the state"),
 )
@@ -171,9 +186,12 @@ NODE_SPECS: dict[str, tuple[ParamSpec, ...]] = {
 
 def resolve(specs: tuple[ParamSpec, ...], values: dict[str, Any], node: str) -> dict[str, Any]:
     """Checked values for ``specs``; unknown names and bad values raise ParameterError."""
-    known = {s.name for s in specs} | {s.name for s in COMMON} | {"use_sim_time"}
+    shared = {s.name for s in COMMON}
+    own = {s.name for s in specs}
     for name in values:
-        if name not in known:
+        if node != "/**" and name in shared and name not in own:
+            continue  # came from /** (node_values merges it in); checked once there
+        if name not in own | {"use_sim_time"}:
             raise ParameterError(f"{node}.{name}", values[name], "is not a parameter of this node")
     checked = {}
     for spec in specs:

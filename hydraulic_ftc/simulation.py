@@ -8,8 +8,9 @@ reference r_k into u_k; the plant integrates [t_k, t_{k+1}] with u_k held.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -78,9 +79,7 @@ def closed_loop(
             )
             xhat[k, 0:n] = x1h
             xhat[k, n : 2 * n] = x2h
-        u, xs, e1, e2, xi, v, status = ftc_law(
-            y[0], xhat[k, n : 2 * n], y[1], y[2], refs[k], ap, hp, vp, gains, yL_ref
-        )
+        u, xs, e1, e2, xi, v, status = ftc_law(y[0], xhat[k, n : 2 * n], y[1], y[2], refs[k], ap, hp, vp, gains, yL_ref)
         ctrl[k, 0] = u
         ctrl[k, 1] = xs
         ctrl[k, 2] = e1
@@ -126,7 +125,7 @@ def simulate(
     """Run the closed loop for ``duration`` [s]; ``progress(done, total)`` is called per chunk."""
     m = cfg.model
     n = m.n
-    N = int(round(duration / m.dt))
+    N = round(duration / m.dt)
     stamps = np.arange(N, dtype=np.int64) * m.period_ns
     t = stamps * 1e-9
     refs = cfg.trajectory.samples(t)
@@ -141,12 +140,28 @@ def simulate(
     for k0 in range(0, N, chunk):
         k1 = min(k0 + chunk, N)
         stop = closed_loop(
-            cfg.plant.x0, refs, m.dt, cfg.plant.substeps, cfg.observer.substeps, m.arm.params, m.hp, m.vp,
-            m.yL_ref, cfg.controller.gains, cfg.observer.gains, k0, k1, state, xhat, ctrl, ctrl_status, plant_status, tau,
+            cfg.plant.x0,
+            refs,
+            m.dt,
+            cfg.plant.substeps,
+            cfg.observer.substeps,
+            m.arm.params,
+            m.hp,
+            m.vp,
+            m.yL_ref,
+            cfg.controller.gains,
+            cfg.observer.gains,
+            k0,
+            k1,
+            state,
+            xhat,
+            ctrl,
+            ctrl_status,
+            plant_status,
+            tau,
         )
         if progress is not None:
             progress(k1, N)
         if stop < k1:
             break
     return Trace(t, stamps, state, xhat, ctrl, refs, ctrl_status, plant_status, tau, stop if stop < N else N)
-

@@ -29,30 +29,47 @@ class Topic:
 
 JOINT_STATES = Topic("/joint_states", JOINT_STATE, "plant_simulator", "measured joint angles [rad]; no velocity")
 CHAMBER_PRESSURES = Topic(
-    "/chamber_pressures", JOINT_STATE, "plant_simulator", "measured chamber pressures",
+    "/chamber_pressures",
+    JOINT_STATE,
+    "plant_simulator",
+    "measured chamber pressures",
     (("P1", "Pa"), ("P2", "Pa")),
 )
 GROUND_TRUTH = Topic(
-    "/plant/ground_truth", JOINT_STATE, "plant_simulator",
+    "/plant/ground_truth",
+    JOINT_STATE,
+    "plant_simulator",
     "true angles [rad], velocities [rad/s], joint torques J^T F [N m] (simulation only)",
 )
 SPOOL_POSITION = Topic(
-    "/plant/spool_position", JOINT_STATE, "plant_simulator", "true spool displacement (simulation only)",
+    "/plant/spool_position",
+    JOINT_STATE,
+    "plant_simulator",
+    "true spool displacement (simulation only)",
     (("xs", "m"),),
 )
 REFERENCE = Topic(
-    "/reference", JOINT_STATE, "trajectory_generator", "reference and its derivatives",
+    "/reference",
+    JOINT_STATE,
+    "trajectory_generator",
+    "reference and its derivatives",
     (("q", "rad"), ("dq", "rad/s"), ("ddq", "rad/s^2"), ("dddq", "rad/s^3")),
 )
 OBSERVER_STATES = Topic(
     "/observer/joint_states", JOINT_STATE, "ftc_observer", "estimated angles [rad] and velocities [rad/s]"
 )
 VALVE_COMMAND = Topic(
-    "/valve_command", JOINT_STATE, "ftc_controller", "valve command u (spool target ks u)",
+    "/valve_command",
+    JOINT_STATE,
+    "ftc_controller",
+    "valve command u (spool target ks u)",
     (("u", "command unit"),),
 )
 CONTROLLER_STATE = Topic(
-    "/ftc_controller/state", JOINT_STATE, "ftc_controller", "controller internals",
+    "/ftc_controller/state",
+    JOINT_STATE,
+    "ftc_controller",
+    "controller internals",
     (("e1", "rad"), ("e2", "rad/s"), ("xi", "rad/s^2"), ("v", "rad/s^3"), ("xs", "m")),
 )
 

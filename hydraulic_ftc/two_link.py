@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -11,7 +11,7 @@ from numba import types
 from numba.extending import overload
 
 from hydraulic_ftc._numba import jit
-from hydraulic_ftc.arm import Array, ArmModel, arm_derivatives, arm_dynamics
+from hydraulic_ftc.arm import ArmModel, Array, arm_derivatives, arm_dynamics
 
 
 class TwoLinkParams(NamedTuple):
@@ -90,7 +90,7 @@ def two_link_dynamics(p: Any, q: Array, qd: Array) -> tuple[Array, Array, Array,
 @jit
 def two_link_derivatives(p: Any, q: Array, qd: Array) -> tuple[Array, Array, Array, Array, Array]:
     """``(dM, dc_dq, dc_dqd, dG, dJ)``, derived by hand and checked against sympy in tests."""
-    a, b, d, g1, g2 = _constants(p)
+    _, b, _, g1, g2 = _constants(p)
     c2, s2 = math.cos(q[1]), math.sin(q[1])
     hh = b * s2
     dM = np.zeros((2, 2, 2))
@@ -140,7 +140,7 @@ def _arm_derivatives_two_link(p, q, qd):  # type: ignore[no-untyped-def]
 class TwoLinkArm(ArmModel):
     """The paper's two-link arm; joint angles from the horizontal [rad]."""
 
-    p: TwoLinkParams = TwoLinkParams()
+    p: TwoLinkParams = field(default_factory=TwoLinkParams)
     joint_names: tuple[str, ...] = ("joint1", "joint2")
 
     @property

@@ -14,7 +14,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-
 from rosbags.typesys.store import Typestore
 
 from hydraulic_ftc.arm import Array
@@ -55,7 +54,7 @@ class JointStateLayout:
         self.typestore = typestore
         self.names = list(names)
         self.lengths = lengths
-        zeros = {f: np.zeros(m) for f, m in zip(ARRAYS, lengths)}
+        zeros = {f: np.zeros(m) for f, m in zip(ARRAYS, lengths, strict=True)}
         base = self.reference(0, **zeros)
         self.template = np.frombuffer(base, np.uint8).copy()
         self.size = self.template.size
@@ -63,7 +62,7 @@ class JointStateLayout:
         self.nanosec_offset = _located(base, self.reference(_NS_PER_S - 1, **zeros), 4, "header.stamp.nanosec")
         self.offsets = {
             f: _located(base, self.reference(0, **{**zeros, f: np.full(m, _MARK)}), 8 * m, f)
-            for f, m in zip(ARRAYS, lengths)
+            for f, m in zip(ARRAYS, lengths, strict=True)
         }
 
     def reference(self, stamp_ns: int, position: Array, velocity: Array, effort: Array) -> bytes:
@@ -104,7 +103,7 @@ class JointStateLayout:
         out[:] = self.template
         out[:, self.sec_offset : self.sec_offset + 4] = sec.astype("<i4").view(np.uint8).reshape(m, 4)
         out[:, self.nanosec_offset : self.nanosec_offset + 4] = nanosec.astype("<u4").view(np.uint8).reshape(m, 4)
-        for field, values, length in zip(ARRAYS, (position, velocity, effort), self.lengths):
+        for field, values, length in zip(ARRAYS, (position, velocity, effort), self.lengths, strict=True):
             if not length:
                 continue
             v = np.ascontiguousarray(values, dtype="<f8")

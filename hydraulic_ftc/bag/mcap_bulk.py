@@ -20,10 +20,10 @@ from __future__ import annotations
 import struct
 import zlib
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from io import BytesIO
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,7 +51,9 @@ def _string(s: str) -> bytes:
 class BulkMcapStorage(McapWriter):
     """rosbags' MCAP storage writer plus :meth:`write_rows`; chunks get a CRC-32."""
 
-    def write_rows(self, ids: Sequence[int], timestamps: NDArray[np.int64], payloads: Sequence[NDArray[np.uint8]]) -> None:
+    def write_rows(
+        self, ids: Sequence[int], timestamps: NDArray[np.int64], payloads: Sequence[NDArray[np.uint8]]
+    ) -> None:
         """Write message i of every channel for each i, channel by channel in ``ids`` order.
 
         Parameters
@@ -59,7 +61,7 @@ class BulkMcapStorage(McapWriter):
         ids
             Channel (connection) ids.
         timestamps
-            (m,) log time = publish time of row i [ns], non-decreasing.
+            (m,) log time = publish time of row i [ns], >= 0.
         payloads
             One (m, size) uint8 array per channel: row i is the serialized message of row i.
         """
@@ -71,7 +73,7 @@ class BulkMcapStorage(McapWriter):
         width = int(starts[-1])
         rows = np.empty((m, width), np.uint8)
         stamp_bytes = stamps.view(np.uint8).reshape(m, 8)
-        for cid, payload, c in zip(ids, payloads, starts):
+        for cid, payload, c in zip(ids, payloads, starts[:-1], strict=True):
             head = struct.pack("<BQHI", _OP_MESSAGE, _MESSAGE_HEAD - 9 + payload.shape[1], cid, 0)
             rows[:, c : c + 15] = np.frombuffer(head, np.uint8)
             rows[:, c + 15 : c + 23] = stamp_bytes
@@ -85,15 +87,15 @@ class BulkMcapStorage(McapWriter):
             base = bio.tell()
             bio.write(rows[a:b].data)
             row_offsets = np.arange(b - a, dtype=np.uint64) * np.uint64(width) + np.uint64(base)
-            for cid, c in zip(ids, starts):
+            for cid, c in zip(ids, starts[:-1], strict=True):
                 self.chunk.msgs[cid].append(np.column_stack((stamps[a:b], row_offsets + np.uint64(c))))
-            self.chunk.message_start_time = min(self.chunk.message_start_time, int(stamps[a]))
-            self.chunk.message_end_time = max(self.chunk.message_end_time, int(stamps[b - 1]))
+            self.chunk.message_start_time = min(self.chunk.message_start_time, int(stamps[a:b].min()))
+            self.chunk.message_end_time = max(self.chunk.message_end_time, int(stamps[a:b].max()))
             if bio.tell() > CHUNK_SIZE:
                 self.close_chunk()
             a = b
-        self.message_start_time = min(self.message_start_time, int(stamps[0]))
-        self.message_end_time = max(self.message_end_time, int(stamps[-1]))
+        self.message_start_time = min(self.message_start_time, int(stamps.min()))
+        self.message_end_time = max(self.message_end_time, int(stamps.max()))
         for cid in ids:
             self.channel_stats[cid] += m
 
@@ -120,8 +122,16 @@ class BulkMcapStorage(McapWriter):
             offsets.append((cid, self.bio.tell()))
             self.bio.write(_record(_OP_MESSAGE_INDEX, struct.pack("<HI", cid, index.nbytes), index.tobytes()))
         rec = BytesIO()
-        rec.write(struct.pack("<QQQQI", chunk.message_start_time, chunk.message_end_time, chunk_start,
-                              chunk_end - chunk_start, len(offsets) * 10))
+        rec.write(
+            struct.pack(
+                "<QQQQI",
+                chunk.message_start_time,
+                chunk.message_end_time,
+                chunk_start,
+                chunk_end - chunk_start,
+                len(offsets) * 10,
+            )
+        )
         for cid, offset in offsets:
             rec.write(struct.pack("<HQ", cid, offset))
         rec.write(struct.pack("<Q", self.bio.tell() - chunk_end))
@@ -142,7 +152,10 @@ class BulkWriter(Writer):
         rosbag2 bag format version.
     """
 
-    STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: BulkMcapStorage}
+    STORAGE_PLUGINS: ClassVar[Mapping[StoragePlugin, type[McapWriter]]] = {
+        **Writer.STORAGE_PLUGINS,
+        StoragePlugin.MCAP: BulkMcapStorage,
+    }
 
     def __init__(self, path: Path | str, *, version: Literal[8, 9] = 9) -> None:
         super().__init__(path, version=version, storage_plugin=StoragePlugin.MCAP)
@@ -159,13 +172,15 @@ class BulkWriter(Writer):
         if len(payloads) != len(connections):
             raise WriterError(f"{len(payloads)} payload arrays for {len(connections)} connections.")
         m = len(timestamps)
-        for c, p in zip(connections, payloads):
+        for c, p in zip(connections, payloads, strict=True):
             if not any(c is x for x in self.connections):
                 raise WriterError(f"Tried to write to unknown connection {c!r}.")
             if p.dtype != np.uint8 or p.ndim != 2 or p.shape[0] != m:
                 raise WriterError(f"Payloads of {c.topic} must be ({m}, size) uint8, not {p.shape} {p.dtype}.")
         if m == 0:
             return
+        if np.min(timestamps) < 0:
+            raise WriterError(f"Negative timestamp {np.min(timestamps)} ns; MCAP log times are unsigned.")
         self.storage.write_rows([c.id for c in connections], timestamps, payloads)
         for c in connections:
             self.counts[c.id] += m

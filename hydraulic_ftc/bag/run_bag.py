@@ -31,8 +31,15 @@ from hydraulic_ftc.simulation import Trace
 BAG_VERSION = 9
 _NO_DURATION = QosTime(0, 0)  # RMW default, i.e. no deadline, lifespan or lease
 QOS = Qos(
-    QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE,
-    _NO_DURATION, _NO_DURATION, QosLiveliness.AUTOMATIC, _NO_DURATION, False,
+    history=QosHistory.KEEP_LAST,
+    depth=10,
+    reliability=QosReliability.RELIABLE,
+    durability=QosDurability.VOLATILE,
+    deadline=_NO_DURATION,
+    lifespan=_NO_DURATION,
+    liveliness=QosLiveliness.AUTOMATIC,
+    liveliness_lease_duration=_NO_DURATION,
+    avoid_ros_namespace_conventions=False,
 )
 """Offered QoS recorded for every topic: reliable, keep last 10, volatile (the rclpy default profile)."""
 
@@ -79,11 +86,11 @@ def _contents(trace: Trace, cfg: Config) -> dict[str, _Content]:
         topics.CHAMBER_PRESSURES.name: channels(topics.CHAMBER_PRESSURES, P),
         topics.GROUND_TRUTH.name: _Content(joints, q, qd, trace.tau[:k]),
         topics.SPOOL_POSITION.name: channels(topics.SPOOL_POSITION, xs),
-        topics.REFERENCE.name: channels(topics.REFERENCE, trace.refs[:k].reshape(k, -1)),
+        topics.REFERENCE.name: channels(topics.REFERENCE, trace.refs[:k].reshape(k, trace.refs.shape[1] * n)),
         topics.OBSERVER_STATES.name: _Content(joints, xhat[:, 0:n], xhat[:, n : 2 * n]),
         topics.VALVE_COMMAND.name: channels(topics.VALVE_COMMAND, ctrl[:, 0]),
         # ctrl rows are [u, xs_req, e1, e2, xi, v]; the topic's channels are e1, e2, xi, v, xs.
-        topics.CONTROLLER_STATE.name: channels(topics.CONTROLLER_STATE, ctrl[:, [2, 3, 4, 5, 1]].reshape(k, -1)),
+        topics.CONTROLLER_STATE.name: channels(topics.CONTROLLER_STATE, ctrl[:, [2, 3, 4, 5, 1]].reshape(k, 5 * n)),
     }
     if set(contents) != {t.name for t in topics.RUN_TOPICS}:
         raise BagError(f"run bag content is defined for {sorted(contents)}, not RUN_TOPICS")
@@ -146,12 +153,10 @@ def write_run_bag(trace: Trace, cfg: Config, path: Path) -> dict[str, int]:
         writer.abort()
         shutil.rmtree(path, ignore_errors=True)
         raise
-    return {t.name: writer.counts[c.id] for t, c in zip(topics.RUN_TOPICS, connections)}
+    return {t.name: writer.counts[c.id] for t, c in zip(topics.RUN_TOPICS, connections, strict=True)}
 
 
-def _check_against_rosbags(
-    layouts: dict[str, JointStateLayout], contents: dict[str, _Content], stamps: Array
-) -> None:
+def _check_against_rosbags(layouts: dict[str, JointStateLayout], contents: dict[str, _Content], stamps: Array) -> None:
     """Compare the first and last message of each topic with rosbags' own serialization.
 
     A cheap guard at every write: the template method assumes a value-independent
