@@ -35,6 +35,10 @@ setup(
     entry_points={
         "console_scripts": [
             "hydraulic-ftc = hydraulic_ftc.cli:main",
+            "plant_simulator = hydraulic_ftc.nodes.plant_simulator:main",
+            "ftc_observer = hydraulic_ftc.nodes.ftc_observer:main",
+            "ftc_controller = hydraulic_ftc.nodes.ftc_controller:main",
+            "trajectory_generator = hydraulic_ftc.nodes.trajectory_generator:main",
         ],
     },
 )

@@ -6,11 +6,12 @@ simplification keeps each pixel column's extremes, so chattering at the
 control rate stays visible. Samples with a controller fault are shaded red;
 a plant fault (the end of the valid data) is a red vertical line.
 
-Speed: matplotlib's automatic layout (tight bounding boxes for titles and
-axis labels, mathtext tick labels on log axes, many ticks) costs more than
-drawing 20 000-sample lines, so titles, labels and tick counts are fixed
-here, and on a machine with two or more cores the figures are drawn by two
-forked processes.
+Speed (the ``simulate`` command has a budget of 2 s, figures included):
+matplotlib's automatic layout (tight bounding boxes for titles and axis
+labels, mathtext tick labels on log axes, many ticks) and building axes cost
+more than drawing 20 000-sample lines. So titles, labels and tick counts are
+fixed here, one Figure is reused for all five (see ``_Sheet``), and with two
+or more cores a forked helper draws part of them.
 """
 
 from __future__ import annotations
@@ -21,12 +22,20 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hydraulic_ftc.metrics import DEFAULT_BAND_RAD, duration_s, observer_errors, settling_times, tracking_errors
+from hydraulic_ftc.metrics import (
+    DEFAULT_BAND_RAD,
+    duration_s,
+    observer_errors,
+    settling_times,
+    times_s,
+    tracking_errors,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -71,7 +80,7 @@ def _decade_label(x: float, _pos: int | None = None) -> str:
 
 
 def _scale(y: Array) -> tuple[float, str]:
-    """A factor 10^-e bringing ``y`` to 1..1000, and the unit prefix "10ᵉ " for the axis label.
+    """A factor 10^-e bringing max |y| into [1, 10), and the matching unit prefix "10ᵉ " for the axis label.
 
     Values as small as observer errors (1e-9 rad) would otherwise get an offset text
     ("1e-9") that sits on the panel title.
@@ -108,6 +117,9 @@ class _Sheet:
         self.grid = self.fig.subplots(max_rows, cols, sharex=True, squeeze=False)
         self.title = self.fig.suptitle("", fontsize=12, fontweight="bold", va="top")
         self.note = self.fig.text(0.5, 0.0, "", ha="center", va="bottom", fontsize=8.5, color=FAULT_COLOR)
+        # PNG compression releases the GIL: a writer thread encodes one figure while the next is drawn.
+        self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hydraulic_ftc-png")
+        self.pending: list[Future[None]] = []
         # The axes share one x ticker, so setting it once sets it everywhere.
         self.grid[0, 0].xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
         yshift = ScaledTranslation(-_YLABEL_OFFSET_IN, 0.0, self.fig.dpi_scale_trans)
@@ -117,6 +129,21 @@ class _Sheet:
             ax.xaxis.set_label_coords(0.5, 0.0, transform=ax.transAxes + xshift)
             ax.tick_params(labelsize=8.5)
             ax.grid(True, linewidth=0.5, alpha=0.45)
+
+    def save(self, path: Path) -> None:
+        """Render now; encode and write ``path`` on the writer thread (see :meth:`close`)."""
+        self.fig.canvas.draw()
+        # A copy, because the next figure draws into the same buffer; RGB, because the page is opaque.
+        rgb = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+        self.pending.append(self.writer.submit(_write_png, rgb, path, self.title.get_text()))
+
+    def close(self) -> None:
+        """Wait for every PNG to be written; re-raises the first write error."""
+        try:
+            for f in self.pending:
+                f.result()
+        finally:
+            self.writer.shutdown()
 
     def start(self, trace: Trace, rows: int, height_per_row: float, title: str) -> Array:
         """Clear and lay out the first ``rows`` rows for a new figure; returns them, (rows, cols).
@@ -190,7 +217,7 @@ def _finish(sheet: _Sheet, axes: Array, trace: Trace, path: Path) -> Path:
     if trace.n_ok < trace.t.shape[0]:
         notes.append(f"red line: plant fault at t = {trace.t[trace.n_ok]:.3f} s, no valid data after it")
     sheet.note.set_text("; ".join(notes))
-    sheet.fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": 1})
+    sheet.save(path)
     return path
 
 
@@ -214,7 +241,7 @@ def _fig3_tracking_errors(
     t = trace.t[:k]
     e1_all, e2_all = tracking_errors(trace)
     e1, e2 = e1_all[:k], e2_all[:k]
-    ts = settling_times(trace.t, e1_all, band_rad)
+    ts = settling_times(times_s(trace), e1_all, band_rad)
     axes = sheet.start(trace, 3, 2.2, "Figure 3: tracking errors (true state)")
     letters = _letters(3, n)
     for j in range(n):
@@ -235,8 +262,10 @@ def _fig3_tracking_errors(
         _ref_line(ax, band_rad, f"band {band_rad:g} rad", right=True)
         if ts[j] is not None:
             ax.axvline(ts[j], color="0.15", linestyle=":", linewidth=1.2)
-            ax.text(ts[j], 0.96, f" settled t = {ts[j]:.2f} s", transform=ax.get_xaxis_transform(), fontsize=8,
-                    va="top", ha="left", color="0.15")
+            late = ts[j] > 0.6 * duration_s(trace)  # the label goes left of the line, inside the panel
+            ax.text(ts[j], 0.96, f"settled t = {ts[j]:.2f} s " if late else f" settled t = {ts[j]:.2f} s",
+                    transform=ax.get_xaxis_transform(), fontsize=8, va="top", ha="right" if late else "left",
+                    color="0.15")
         else:
             ax.text(0.99, 0.96, f"not settled within {band_rad:g} rad", transform=ax.transAxes, fontsize=8,
                     va="top", ha="right", color=FAULT_COLOR)
@@ -277,10 +306,18 @@ def _fig5_chamber_pressures(sheet: _Sheet, trace: Trace, cfg: Config, path: Path
     for j in range(n):
         for row, (block, name, what) in enumerate(((2, "P1", "forward"), (3, "P2", "return"))):
             ax = axes[row, j]
-            ax.plot(t, trace.state[:k, block * n + j] * 1e-6, color=_color(j), linewidth=0.9)
+            P = trace.state[:k, block * n + j] * 1e-6
+            ax.plot(t, P, color=_color(j), linewidth=0.9)
             _ref_line(ax, Ps, f"Ps = {Ps:.2f} MPa")
             _ref_line(ax, Pr, f"Pr = {Pr:.2f} MPa")
-            ax.set_ylim(Pr - 0.05 * (Ps - Pr), Ps + 0.14 * (Ps - Pr))
+            span = Ps - Pr
+            lo, hi = (float(np.nanmin(P)), float(np.nanmax(P))) if np.isfinite(P).any() else (Pr, Ps)
+            # The full (Pr, Ps) range always, widened when a chamber leaves it, so excursions are never cut off.
+            ax.set_ylim(min(Pr - 0.05 * span, lo - 0.03 * span), max(Ps + 0.14 * span, hi + 0.08 * span))
+            out = [f"max {hi:.2f} MPa > Ps"] if hi > Ps else []
+            out += [f"min {lo:.2f} MPa < Pr"] if lo < Pr else []
+            if out:
+                ax.set_title(", ".join(out), loc="right", y=1.0, pad=4.0, fontsize=8, color=FAULT_COLOR)
             _panel(ax, letters[row, j], f"{what} pressure {name} in actuator {j + 1}", f"{name} [MPa]")
     return _finish(sheet, axes, trace, path)
 
@@ -337,13 +374,27 @@ _CHILD_SHARE = (1, 2, 3)
 _HELPER_GRACE_S = 10.0
 
 
+def _write_png(rgb: Array, path: Path, title: str) -> None:
+    """Encode an (H, W, 3) uint8 image as PNG; fast compression, since the figures are rewritten every run."""
+    import matplotlib
+    from PIL import Image, PngImagePlugin
+
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Title", title)
+    info.add_text("Software", f"hydraulic_ftc, matplotlib {matplotlib.__version__}")
+    Image.fromarray(rgb).save(path, format="png", compress_level=1, pnginfo=info, dpi=(DPI, DPI))
+
+
 def _draw(trace: Trace, cfg: Config, paths: list[Path], band_rad: float, which: tuple[int, ...]) -> None:
     sheet = _Sheet(trace.n)
-    for i in which:
-        if i == 0:
-            _fig3_tracking_errors(sheet, trace, cfg, paths[0], band_rad)
-        else:
-            _FIGURES[i](sheet, trace, cfg, paths[i])
+    try:
+        for i in which:
+            if i == 0:
+                _fig3_tracking_errors(sheet, trace, cfg, paths[0], band_rad)
+            else:
+                _FIGURES[i](sheet, trace, cfg, paths[i])
+    finally:
+        sheet.close()
 
 
 def _child(trace: Trace, cfg: Config, paths: list[Path], band_rad: float, which: tuple[int, ...]) -> None:

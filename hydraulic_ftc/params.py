@@ -21,6 +21,7 @@ INTEGER = "integer"
 STRING = "string"
 DOUBLE_ARRAY = "double_array"
 STRING_ARRAY = "string_array"
+BOOL = "bool"
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,9 @@ class ParamSpec:
             elif kind == INTEGER:
                 if isinstance(item, bool) or not isinstance(item, int):
                     raise ParameterError(self.name, value, "must be an integer")
+            elif kind == BOOL:
+                if not isinstance(item, bool):
+                    raise ParameterError(self.name, value, "must be true or false")
             elif kind in (STRING, STRING_ARRAY):
                 if not isinstance(item, str):
                     raise ParameterError(self.name, value, "must be a string")
@@ -89,6 +93,15 @@ _hyd_defaults = HydraulicParams()
 
 COMMON: tuple[ParamSpec, ...] = (
     _positive("rate_hz", 1000.0, "control rate of every node [Hz]"),
+    ParamSpec(
+        "mode", STRING, "realtime", "clock mode of the graph: own deadlines, or lockstep on the plant's /clock",
+        choices=("realtime", "lockstep"),
+    ),
+    ParamSpec(
+        "executor", STRING, "events", "rclpy executor of each node (see README, executor choice)",
+        choices=("events", "single_threaded"),
+    ),
+    ParamSpec("autostart", BOOL, True, "configure and activate on start; the launcher sets false and drives it"),
     ParamSpec("joint_names", STRING_ARRAY, ["joint1", "joint2"], "joint names, in the arm's order"),
     ParamSpec("arm.model", STRING, "two_link", "arm model", choices=("two_link",)),
     *(
@@ -136,6 +149,8 @@ PLANT: tuple[ParamSpec, ...] = (
         "explicit initial [P1 per joint..., P2 per joint...] [Pa]; empty: static equilibrium",
     ),
     ParamSpec("substeps", INTEGER, 1, "RK4 steps of the plant per control period", lo=1, hi=1000),
+    _positive("command_timeout", 0.02, "realtime: close the valve when no command came for this long [s]"),
+    ParamSpec("max_samples", INTEGER, 0, "lockstep: stop after this many samples; 0 runs until stopped", lo=0),
 )
 
 CONTROLLER: tuple[ParamSpec, ...] = (
@@ -158,6 +173,10 @@ CONTROLLER: tuple[ParamSpec, ...] = (
     ),
     _positive("min_jacobian", 1.0e-3, "smallest |J_ii| [m/rad] before the controller refuses the posture"),
     _positive("min_input_gain", 1.0, "smallest valve input gain b [N/(s m)] before the controller refuses the state"),
+    ParamSpec(
+        "watchdog_periods", INTEGER, 5, "realtime: sensor data older than this many periods give the safe output",
+        lo=1, hi=1000,
+    ),
 )
 
 OBSERVER: tuple[ParamSpec, ...] = (

@@ -119,6 +119,14 @@ def plant_step(
     return x, status
 
 
+@jit
+def joint_torque(x: Array, ap: Any, hp: HydraulicParams) -> Array:
+    """tau = J^T (A1 P1 - A2 P2) [N m] at plant state ``x``."""
+    n = x.shape[0] // 5
+    _, _, _, _, J = arm_dynamics(ap, x[0:n], x[n : 2 * n])
+    return rmatvec(J, hp.A1 * x[2 * n : 3 * n] - hp.A2 * x[3 * n : 4 * n])
+
+
 def pack_state(q: Array, qd: Array, P1: Array, P2: Array, xs: Array) -> Array:
     """Concatenate the plant state (5n,)."""
     return np.concatenate([q, qd, P1, P2, xs]).astype(np.float64)

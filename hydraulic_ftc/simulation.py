@@ -16,13 +16,12 @@ import numpy as np
 
 from hydraulic_ftc import plant as plt_
 from hydraulic_ftc._numba import jit
-from hydraulic_ftc.arm import Array, arm_dynamics
+from hydraulic_ftc.arm import Array
 from hydraulic_ftc.config import Config
 from hydraulic_ftc.controller import FtcGains, ftc_law
 from hydraulic_ftc.hydraulics import HydraulicParams
-from hydraulic_ftc.linalg import rmatvec
 from hydraulic_ftc.observer import ObserverGains, observer_update
-from hydraulic_ftc.plant import ValveParams, plant_step
+from hydraulic_ftc.plant import ValveParams, joint_torque, plant_step
 
 
 @jit
@@ -87,8 +86,7 @@ def closed_loop(
         ctrl[k, 4] = xi
         ctrl[k, 5] = v
         ctrl_status[k] = status
-        _, _, _, _, J = arm_dynamics(ap, y[0], x[n : 2 * n])
-        tau[k] = rmatvec(J, hp.A1 * y[1] - hp.A2 * y[2])
+        tau[k] = joint_torque(x, ap, hp)
         y_prev = y
         if k + 1 < state.shape[0]:
             x_next, pstatus = plant_step(x, u, dt, plant_substeps, ap, hp, vp, yL_ref)

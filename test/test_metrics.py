@@ -186,3 +186,47 @@ def test_write_figures_marks_faults(cfg, tmp_path: Path) -> None:  # type: ignor
     tr.plant_status[900] = plt_.NON_FINITE
     paths = write_figures(tr, cfg, tmp_path, parallel=False)
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def _fault_trace() -> Trace:
+    N = 1500
+    e1 = np.zeros((N, 2))
+    e1[:, 0] = 0.02 * np.exp(-np.arange(N) / 300.0) * np.cos(np.arange(N) / 50.0)
+    e1[:, 1] = 1e-3 * np.sin(np.arange(N) / 20.0)
+    tr = make_trace(N, e1, n_ok=1200)
+    tr.ctrl_status[300:400] = ctl.SINGULAR_INPUT_GAIN
+    tr.plant_status[1200] = plt_.NON_FINITE
+    tr.state[:1200, 2 * N_JOINTS] = 11.0e6  # above Ps: the pressure panel widens its range
+    return tr
+
+
+def test_reused_figure_draws_the_same_pixels_as_a_fresh_one(cfg, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from PIL import Image
+
+    from hydraulic_ftc import figures
+
+    tr = _fault_trace()
+    reused = figures.write_figures(tr, cfg, tmp_path / "reused", parallel=False)
+    fresh = [tmp_path / "fresh" / name for name in figures.FIGURE_FILES]
+    fresh[0].parent.mkdir()
+    for i in reversed(range(len(fresh))):  # each on its own new Figure
+        figures._draw(tr, cfg, fresh, 1e-4, (i,))
+    for a, b in zip(reused, fresh, strict=True):
+        assert np.array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b))), a.name
+
+
+def test_parallel_drawing_falls_back_when_the_helper_fails(cfg, tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import os
+
+    from hydraulic_ftc import figures
+
+    parent, real = os.getpid(), figures._FIGURES
+
+    def fails_in_helper(*args):  # type: ignore[no-untyped-def]
+        if os.getpid() != parent:
+            raise RuntimeError("helper broke")
+        return real[1](*args)
+
+    monkeypatch.setattr(figures, "_FIGURES", (real[0], fails_in_helper, *real[2:]))
+    paths = figures.write_figures(_fault_trace(), cfg, tmp_path, parallel=True)
+    assert all(p.stat().st_size > 10_000 for p in paths)

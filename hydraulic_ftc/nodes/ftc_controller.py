@@ -1,0 +1,182 @@
+"""ftc_controller: the finite-time output-feedback law (Theorem 6, eq. 20/21) as a node.
+
+A sample is complete when the angles, pressures and estimate with one stamp
+have arrived (and, in lockstep, the reference with that stamp; in realtime the
+latest reference). The command carries the sample's stamp, so the plant knows
+which sample it answers and the latency is measured from stamps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from sensor_msgs.msg import JointState
+
+from hydraulic_ftc import controller as ctl
+from hydraulic_ftc.config import build_controller
+from hydraulic_ftc.nodes.base import COMMAND_QOS, GraphNode, latest_sample_qos, run
+from hydraulic_ftc.nodes.messages import MalformedMessageError, joint_state, read_joint_state, stamp_ns
+from hydraulic_ftc.params import CONTROLLER
+from hydraulic_ftc.topics import (
+    CHAMBER_PRESSURES,
+    CONTROLLER_STATE,
+    JOINT_STATES,
+    OBSERVER_STATES,
+    REFERENCE,
+    VALVE_COMMAND,
+)
+
+
+class FtcController(GraphNode):
+    SPECS = CONTROLLER
+    SAMPLE_DRIVEN = True
+
+    def __init__(self) -> None:
+        super().__init__("ftc_controller")
+        self.gains = build_controller(self.values).gains
+        self.channels = {
+            t.name: t.channels(self.joint_names)
+            for t in (CHAMBER_PRESSURES, REFERENCE, VALVE_COMMAND, CONTROLLER_STATE)
+        }
+        self.watchdog_ns = self.values["watchdog_periods"] * self.model.period_ns
+
+    def configure(self) -> None:
+        qos = latest_sample_qos(self.lockstep)
+        self.pub_u = self.publisher(JointState, VALVE_COMMAND.name, COMMAND_QOS)
+        self.pub_state = self.publisher(JointState, CONTROLLER_STATE.name)
+        self.subscription(JointState, JOINT_STATES.name, self.on_joint_states, qos)
+        self.subscription(JointState, CHAMBER_PRESSURES.name, self.on_pressures, qos)
+        self.subscription(JointState, OBSERVER_STATES.name, self.on_estimate, qos)
+        self.subscription(JointState, REFERENCE.name, self.on_reference, qos)
+
+    def reset(self) -> None:
+        self.q: tuple[int, np.ndarray] | None = None
+        self.p: tuple[int, np.ndarray] | None = None
+        self.est: tuple[int, np.ndarray] | None = None
+        self.ref: tuple[int, np.ndarray] | None = None
+        self.last_ns: int | None = None
+        self.last_sensor_arrival_ns: int | None = None
+        self.status = ctl.OK
+        self.status_count = 0
+        self.watchdog_tripped = False
+        self.watchdog_trips = 0
+
+    # -- inputs, each checked before it can reach the law ------------------
+    def _read(self, msg: JointState, topic: str, names, *fields: str):  # type: ignore[no-untyped-def]
+        try:
+            return stamp_ns(msg.header.stamp), read_joint_state(msg, names, *fields)
+        except MalformedMessageError as exc:
+            self.drop(topic, str(exc))
+            return None
+
+    def on_joint_states(self, msg: JointState) -> None:
+        got = self._read(msg, JOINT_STATES.name, self.joint_names, "position")
+        if got:
+            self.q = (got[0], got[1][0])
+            self.last_sensor_arrival_ns = self.steady.now().nanoseconds
+            self.update()
+
+    def on_pressures(self, msg: JointState) -> None:
+        got = self._read(msg, CHAMBER_PRESSURES.name, self.channels[CHAMBER_PRESSURES.name], "position")
+        if got:
+            self.p = (got[0], got[1][0])
+            self.update()
+
+    def on_estimate(self, msg: JointState) -> None:
+        got = self._read(msg, OBSERVER_STATES.name, self.joint_names, "position", "velocity")
+        if got:
+            self.est = (got[0], got[1][1])
+            self.update()
+
+    def on_reference(self, msg: JointState) -> None:
+        got = self._read(msg, REFERENCE.name, self.channels[REFERENCE.name], "position")
+        if got:
+            self.ref = (got[0], got[1][0].reshape(4, self.model.n))
+            self.update()
+
+    # -- the law -----------------------------------------------------------
+    def update(self) -> None:
+        if not self.active or self.q is None or self.p is None or self.est is None or self.ref is None:
+            return
+        ns = self.q[0]
+        if self.p[0] != ns or self.est[0] != ns or (self.lockstep and self.ref[0] != ns):
+            return
+        if self.last_ns is not None and ns <= self.last_ns:
+            return
+        start = self.steady.now().nanoseconds
+        self.timing.start(start)
+        m, n = self.model, self.model.n
+        u, xs, e1, e2, xi, v, status = ctl.ftc_law(
+            self.q[1],
+            self.est[1],
+            self.p[1][:n],
+            self.p[1][n:],
+            self.ref[1],
+            m.arm.params,
+            m.hp,
+            m.vp,
+            self.gains,
+            m.yL_ref,
+        )
+        if status != ctl.OK:
+            self.status_count += 1
+            if status != self.status:
+                self.get_logger().error(f"safe output (valve closed): {ctl.STATUS_TEXT[status]}")
+        self.status = status
+        self.last_ns = ns
+        self.send(self.pub_u, joint_state(ns, self.channels[VALVE_COMMAND.name], u))
+        self.send(
+            self.pub_state, joint_state(ns, self.channels[CONTROLLER_STATE.name], np.concatenate([e1, e2, xi, v, xs]))
+        )
+        end = self.steady.now().nanoseconds
+        self.timing.stop(start, end)
+        if not self.lockstep:
+            self.timing.latency.add((self.ros_now_ns() - ns) * 1e-9)
+        if self.watchdog_tripped:
+            self.get_logger().info("sensor data back: watchdog cleared")
+            self.watchdog_tripped = False
+
+    def tick(self, now_ns: int) -> None:
+        """Watchdog: stale sensor data give the safe output, valve closed."""
+        if self.last_sensor_arrival_ns is None:
+            return
+        age = self.steady.now().nanoseconds - self.last_sensor_arrival_ns
+        if age <= self.watchdog_ns:
+            return
+        if not self.watchdog_tripped:
+            self.watchdog_trips += 1
+            self.get_logger().error(f"sensor data {age * 1e-6:.1f} ms old: safe output, valve closed")
+            self.publish_diagnostics()
+        self.watchdog_tripped = True
+        self.send(self.pub_u, joint_state(self.ros_now_ns(), self.channels[VALVE_COMMAND.name], np.zeros(self.model.n)))
+
+    def statuses(self) -> list[DiagnosticStatus]:
+        values = [
+            KeyValue(key="safe_output_samples", value=str(self.status_count)),
+            KeyValue(key="watchdog_trips", value=str(self.watchdog_trips)),
+        ]
+        if self.watchdog_tripped:
+            return [
+                DiagnosticStatus(
+                    level=DiagnosticStatus.STALE,
+                    name="ftc_controller: law",
+                    message="sensor data stale: safe output, valve closed",
+                    values=values,
+                )
+            ]
+        if self.status != ctl.OK:
+            return [
+                DiagnosticStatus(
+                    level=DiagnosticStatus.ERROR,
+                    name="ftc_controller: law",
+                    message=f"safe output: {ctl.STATUS_TEXT[self.status]}",
+                    values=values,
+                )
+            ]
+        return [
+            DiagnosticStatus(level=DiagnosticStatus.OK, name="ftc_controller: law", message="tracking", values=values)
+        ]
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(FtcController, args)
