@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -12,6 +10,7 @@ from datetime import datetime
 from pathlib import Path
 
 from hydraulic_ftc.errors import HydraulicFtcError, InfeasibleError
+from hydraulic_ftc.rundir import copy_params, fresh_dir, write_products
 
 DEFAULT_DURATION = 20.0
 
@@ -32,13 +31,6 @@ examples:
 
 def _default_output(kind: str) -> Path:
     return Path("runs") / f"{kind}-{datetime.now():%Y%m%d-%H%M%S}"
-
-
-def _fresh_dir(path: Path) -> Path:
-    if path.exists() and any(path.iterdir()):
-        raise HydraulicFtcError(f"output directory {path} exists and is not empty; choose another with --output")
-    path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 _DISPLAY_UNITS = {"N": (1e-3, "kN"), "Pa": (1e-6, "MPa"), "m": (1e3, "mm")}
@@ -105,7 +97,7 @@ def cmd_simulate(args: argparse.Namespace, console) -> int:  # type: ignore[no-u
     started = time.perf_counter()
     cfg = load_config(args.config)
     _run_check(cfg, args.duration, console, quiet_ok=True)
-    out = _fresh_dir(args.output or _default_output("sim"))
+    out = fresh_dir(args.output or _default_output("sim"))
     with Progress(
         TextColumn("simulating"),
         BarColumn(),
@@ -117,18 +109,101 @@ def cmd_simulate(args: argparse.Namespace, console) -> int:  # type: ignore[no-u
         task = progress.add_task("sim", total=args.duration)
         trace = simulate(cfg, args.duration, lambda done, total: progress.update(task, completed=done * cfg.model.dt))
     from hydraulic_ftc.bag.run_bag import write_run_bag
-    from hydraulic_ftc.figures import write_figures
-    from hydraulic_ftc.metrics import summarize
 
-    shutil.copyfile(args.config, out / "params.yaml")
+    copy_params(args.config, out)
     counts = write_run_bag(trace, cfg, out / "bag")
-    figures = write_figures(trace, cfg, out / "figures")
-    summary = summarize(trace, cfg)
-    summary["messages"] = counts
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    console.print(f"wrote {out}/ (bag, {len(figures)} figures, summary.json) in {time.perf_counter() - started:.2f} s")
+    summary = write_products(out, trace, cfg, {"messages": counts})
+    console.print(f"wrote {out}/ (bag, figures, summary.json) in {time.perf_counter() - started:.2f} s")
     _print_summary(summary, console)
     return 0 if not summary.get("faults") else 1
+
+
+def cmd_launch(args: argparse.Namespace, console) -> int:  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    from hydraulic_ftc.bag.run_reader import read_run_dir
+    from hydraulic_ftc.config import load_config
+    from hydraulic_ftc.launch import GraphLauncher, LaunchError, default_domain_id
+    from hydraulic_ftc.simulation import simulate
+
+    cfg = load_config(args.config)
+    _run_check(cfg, args.duration, console, quiet_ok=True)
+    out = fresh_dir(args.output or _default_output(args.mode))
+    copy_params(args.config, out)
+    simulate(cfg, 10 * cfg.model.dt)  # compile or load the kernels once, not in four nodes at a time
+    domain = args.domain_id if args.domain_id is not None else default_domain_id()
+    console.print(f"launching the {args.mode} graph on ROS_DOMAIN_ID={domain} for {args.duration:g} s -> {out}/")
+    error: LaunchError | None = None
+    with Progress(
+        TextColumn(f"{args.mode}"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+        console=console,
+        transient=True,
+    ) as progress:
+        task = progress.add_task("run", total=args.duration)
+        launcher = GraphLauncher(
+            cfg,
+            args.config,
+            args.mode,
+            args.duration,
+            out,
+            domain,
+            progress=lambda done, total: progress.update(task, completed=done),
+            log=console.print,
+        )
+        try:
+            launcher.run()
+        except LaunchError as exc:
+            error = exc
+    result = launcher.result
+    extra = {
+        "mode": args.mode,
+        "domain_id": domain,
+        "wall_s": result.wall_s,
+        "messages": result.counts,
+        "graph": graph_summary(result),
+        "failed_node": result.failed,
+    }
+    try:
+        run_cfg, trace = read_run_dir(out)
+        summary = write_products(out, trace, run_cfg, extra)
+        _print_summary(summary, console)
+    except HydraulicFtcError as exc:
+        console.print(f"[yellow]no figures or summary from the recorded bag: {exc}[/yellow]")
+    if error is not None:
+        raise error
+    console.print(f"wrote {out}/ (bag, figures, summary.json, logs)")
+    return 0
+
+
+def graph_summary(result) -> dict:  # type: ignore[no-untyped-def]
+    """Per node, its last loop report; per topic, messages sent against messages recorded."""
+    from hydraulic_ftc.launch import NODES
+
+    nodes = {}
+    sent: dict[str, int] = {}
+    for name, values in result.diagnostics.items():
+        if not name.endswith(": loop"):
+            continue
+        node = name.removesuffix(": loop")
+        nodes[node] = {k: _number(v) for k, v in values.items() if not k.startswith(("sent ", "dropped "))}
+        nodes[node]["dropped"] = {k[8:]: int(v) for k, v in values.items() if k.startswith("dropped ")}
+        for k, v in values.items():
+            if k.startswith("sent "):
+                sent[k[5:]] = sent.get(k[5:], 0) + int(v)
+    loss = {
+        t: {"sent": n, "recorded": result.counts.get(t, 0), "lost": n - result.counts.get(t, 0)}
+        for t, n in sorted(sent.items())
+    }
+    return {"nodes": {n: nodes.get(n) for n in NODES if n in nodes} | nodes, "messages": loss}
+
+
+def _number(value: str) -> float | str:
+    try:
+        return float(value)
+    except ValueError:
+        return value
 
 
 def _print_summary(summary: dict, console) -> None:  # type: ignore[no-untyped-def]
@@ -168,6 +243,32 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=DEFAULT_DURATION, help="simulated seconds (default 20)")
     sim.add_argument("--output", type=Path, default=None, help="run directory (default runs/sim-<time>)")
     sim.set_defaults(func=cmd_simulate)
+
+    launch = sub.add_parser(
+        "launch",
+        help="run the ROS 2 node graph (one process per node), record it, write a run directory",
+        description="Check feasibility, start plant_simulator, ftc_observer, ftc_controller and trajectory_generator "
+        "as separate processes on a private DDS domain, wait until every publisher and subscriber of the loop has "
+        "been discovered, activate them (the plant last), run for DURATION, then stop them cleanly with SIGINT. "
+        "Writes the same run directory as simulate, plus logs/. realtime: every node on its own 1/rate_hz deadlines "
+        "against the monotonic clock. lockstep: the plant owns /clock and advances only when the command for the "
+        "current sample has arrived, so the bag equals simulate's. Exits 1 if a node died.",
+    )
+    launch.add_argument("--config", required=True, type=Path, help="ROS 2 parameters file")
+    launch.add_argument(
+        "--mode", choices=("realtime", "lockstep"), default="realtime", help="clock mode (default realtime)"
+    )
+    launch.add_argument(
+        "--duration",
+        type=float,
+        default=DEFAULT_DURATION,
+        help="seconds to run: wall time in realtime, simulated time in lockstep (default 20)",
+    )
+    launch.add_argument("--output", type=Path, default=None, help="run directory (default runs/<mode>-<time>)")
+    launch.add_argument(
+        "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: 100 + pid %% 100)"
+    )
+    launch.set_defaults(func=cmd_launch)
     return parser
 
 

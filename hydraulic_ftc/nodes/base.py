@@ -91,6 +91,7 @@ class GraphNode(LifecycleNode):
         # Diagnostics run on the steady clock: sim time in lockstep races ahead of 1 Hz.
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=self.steady)
         self._resources: list[object] = []
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
 
     # -- lifecycle ---------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -149,8 +150,9 @@ class GraphNode(LifecycleNode):
         self._resources.append(pub)
         return pub
 
-    def subscription(self, msg_type: type, topic: str, callback: Callable, qos: QoSProfile):  # type: ignore[no-untyped-def]
-        sub = self.create_subscription(msg_type, topic, callback, qos)
+    def subscription(self, msg_type: type, topic: str, callback: Callable, qos: QoSProfile, raw: bool = True):  # type: ignore[no-untyped-def]
+        """A subscription; ``raw``: the callback gets CDR bytes, for a :class:`JointStateCodec`."""
+        sub = self.create_subscription(msg_type, topic, callback, qos, raw=raw)
         self._resources.append(sub)
         return sub
 
@@ -164,7 +166,10 @@ class GraphNode(LifecycleNode):
             self.get_logger().warning(f"dropped message on {topic} ({self.dropped[topic]} so far): {reason}")
 
     def ros_now_ns(self) -> int:
-        return self.get_clock().now().nanoseconds
+        """ROS time [ns]; without sim time that is the system clock, read without rclpy's overhead."""
+        if self._sim_time:
+            return self.get_clock().now().nanoseconds
+        return time.time_ns()
 
     def loop_status(self) -> DiagnosticStatus:
         summary = self.timing.summary()

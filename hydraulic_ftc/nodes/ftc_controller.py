@@ -8,6 +8,8 @@ which sample it answers and the latency is measured from stamps.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
@@ -15,7 +17,8 @@ from sensor_msgs.msg import JointState
 from hydraulic_ftc import controller as ctl
 from hydraulic_ftc.config import build_controller
 from hydraulic_ftc.nodes.base import COMMAND_QOS, GraphNode, latest_sample_qos, run
-from hydraulic_ftc.nodes.messages import MalformedMessageError, joint_state, read_joint_state, stamp_ns
+from hydraulic_ftc.nodes.codec import JointStateCodec
+from hydraulic_ftc.nodes.messages import MalformedMessageError
 from hydraulic_ftc.params import CONTROLLER
 from hydraulic_ftc.topics import (
     CHAMBER_PRESSURES,
@@ -34,9 +37,14 @@ class FtcController(GraphNode):
     def __init__(self) -> None:
         super().__init__("ftc_controller")
         self.gains = build_controller(self.values).gains
-        self.channels = {
-            t.name: t.channels(self.joint_names)
-            for t in (CHAMBER_PRESSURES, REFERENCE, VALVE_COMMAND, CONTROLLER_STATE)
+        names = self.joint_names
+        self.codecs = {
+            JOINT_STATES.name: JointStateCodec(names),
+            CHAMBER_PRESSURES.name: JointStateCodec(CHAMBER_PRESSURES.channels(names)),
+            OBSERVER_STATES.name: JointStateCodec(names, ("position", "velocity")),
+            REFERENCE.name: JointStateCodec(REFERENCE.channels(names)),
+            VALVE_COMMAND.name: JointStateCodec(VALVE_COMMAND.channels(names)),
+            CONTROLLER_STATE.name: JointStateCodec(CONTROLLER_STATE.channels(names)),
         }
         self.watchdog_ns = self.values["watchdog_periods"] * self.model.period_ns
 
@@ -62,34 +70,34 @@ class FtcController(GraphNode):
         self.watchdog_trips = 0
 
     # -- inputs, each checked before it can reach the law ------------------
-    def _read(self, msg: JointState, topic: str, names, *fields: str):  # type: ignore[no-untyped-def]
+    def _read(self, topic: str, data: bytes) -> tuple[int, tuple[np.ndarray, ...]] | None:
         try:
-            return stamp_ns(msg.header.stamp), read_joint_state(msg, names, *fields)
+            return self.codecs[topic].decode(data)
         except MalformedMessageError as exc:
             self.drop(topic, str(exc))
             return None
 
-    def on_joint_states(self, msg: JointState) -> None:
-        got = self._read(msg, JOINT_STATES.name, self.joint_names, "position")
+    def on_joint_states(self, data: bytes) -> None:
+        got = self._read(JOINT_STATES.name, data)
         if got:
             self.q = (got[0], got[1][0])
-            self.last_sensor_arrival_ns = self.steady.now().nanoseconds
+            self.last_sensor_arrival_ns = time.monotonic_ns()
             self.update()
 
-    def on_pressures(self, msg: JointState) -> None:
-        got = self._read(msg, CHAMBER_PRESSURES.name, self.channels[CHAMBER_PRESSURES.name], "position")
+    def on_pressures(self, data: bytes) -> None:
+        got = self._read(CHAMBER_PRESSURES.name, data)
         if got:
             self.p = (got[0], got[1][0])
             self.update()
 
-    def on_estimate(self, msg: JointState) -> None:
-        got = self._read(msg, OBSERVER_STATES.name, self.joint_names, "position", "velocity")
+    def on_estimate(self, data: bytes) -> None:
+        got = self._read(OBSERVER_STATES.name, data)
         if got:
             self.est = (got[0], got[1][1])
             self.update()
 
-    def on_reference(self, msg: JointState) -> None:
-        got = self._read(msg, REFERENCE.name, self.channels[REFERENCE.name], "position")
+    def on_reference(self, data: bytes) -> None:
+        got = self._read(REFERENCE.name, data)
         if got:
             self.ref = (got[0], got[1][0].reshape(4, self.model.n))
             self.update()
@@ -103,7 +111,7 @@ class FtcController(GraphNode):
             return
         if self.last_ns is not None and ns <= self.last_ns:
             return
-        start = self.steady.now().nanoseconds
+        start = time.monotonic_ns()
         self.timing.start(start)
         m, n = self.model, self.model.n
         u, xs, e1, e2, xi, v, status = ctl.ftc_law(
@@ -124,11 +132,9 @@ class FtcController(GraphNode):
                 self.get_logger().error(f"safe output (valve closed): {ctl.STATUS_TEXT[status]}")
         self.status = status
         self.last_ns = ns
-        self.send(self.pub_u, joint_state(ns, self.channels[VALVE_COMMAND.name], u))
-        self.send(
-            self.pub_state, joint_state(ns, self.channels[CONTROLLER_STATE.name], np.concatenate([e1, e2, xi, v, xs]))
-        )
-        end = self.steady.now().nanoseconds
+        self.send(self.pub_u, self.codecs[VALVE_COMMAND.name].encode(ns, u))
+        self.send(self.pub_state, self.codecs[CONTROLLER_STATE.name].encode(ns, np.concatenate([e1, e2, xi, v, xs])))
+        end = time.monotonic_ns()
         self.timing.stop(start, end)
         if not self.lockstep:
             self.timing.latency.add((self.ros_now_ns() - ns) * 1e-9)
@@ -140,7 +146,7 @@ class FtcController(GraphNode):
         """Watchdog: stale sensor data give the safe output, valve closed."""
         if self.last_sensor_arrival_ns is None:
             return
-        age = self.steady.now().nanoseconds - self.last_sensor_arrival_ns
+        age = time.monotonic_ns() - self.last_sensor_arrival_ns
         if age <= self.watchdog_ns:
             return
         if not self.watchdog_tripped:
@@ -148,7 +154,7 @@ class FtcController(GraphNode):
             self.get_logger().error(f"sensor data {age * 1e-6:.1f} ms old: safe output, valve closed")
             self.publish_diagnostics()
         self.watchdog_tripped = True
-        self.send(self.pub_u, joint_state(self.ros_now_ns(), self.channels[VALVE_COMMAND.name], np.zeros(self.model.n)))
+        self.send(self.pub_u, self.codecs[VALVE_COMMAND.name].encode(self.ros_now_ns(), np.zeros(self.model.n)))
 
     def statuses(self) -> list[DiagnosticStatus]:
         values = [

@@ -6,13 +6,16 @@ over the time since the previous sample, exactly as the offline simulator does.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
 from sensor_msgs.msg import JointState
 
 from hydraulic_ftc.config import build_observer
 from hydraulic_ftc.nodes.base import GraphNode, latest_sample_qos, run
-from hydraulic_ftc.nodes.messages import MalformedMessageError, joint_state, read_joint_state, stamp_ns
+from hydraulic_ftc.nodes.codec import JointStateCodec
+from hydraulic_ftc.nodes.messages import MalformedMessageError
 from hydraulic_ftc.observer import observer_update
 from hydraulic_ftc.params import OBSERVER
 from hydraulic_ftc.topics import CHAMBER_PRESSURES, JOINT_STATES, OBSERVER_STATES
@@ -25,7 +28,9 @@ class FtcObserver(GraphNode):
     def __init__(self) -> None:
         super().__init__("ftc_observer")
         self.obs = build_observer(self.values)
-        self.pressure_channels = CHAMBER_PRESSURES.channels(self.joint_names)
+        self.q_codec = JointStateCodec(self.joint_names)
+        self.p_codec = JointStateCodec(CHAMBER_PRESSURES.channels(self.joint_names))
+        self.est_codec = JointStateCodec(self.joint_names, ("position", "velocity"))
         self.stale_after_ns = 5 * self.model.period_ns
 
     def configure(self) -> None:
@@ -43,22 +48,22 @@ class FtcObserver(GraphNode):
         self.x2h = np.zeros(self.model.n)
         self.last_arrival_ns: int | None = None
 
-    def on_joint_states(self, msg: JointState) -> None:
+    def on_joint_states(self, data: bytes) -> None:
         try:
-            (q,) = read_joint_state(msg, self.joint_names, "position")
+            ns, (q,) = self.q_codec.decode(data)
         except MalformedMessageError as exc:
             self.drop(JOINT_STATES.name, str(exc))
             return
-        self.q = (stamp_ns(msg.header.stamp), q)
+        self.q = (ns, q)
         self.update()
 
-    def on_pressures(self, msg: JointState) -> None:
+    def on_pressures(self, data: bytes) -> None:
         try:
-            (p,) = read_joint_state(msg, self.pressure_channels, "position")
+            ns, (p,) = self.p_codec.decode(data)
         except MalformedMessageError as exc:
             self.drop(CHAMBER_PRESSURES.name, str(exc))
             return
-        self.p = (stamp_ns(msg.header.stamp), p)
+        self.p = (ns, p)
         self.update()
 
     def update(self) -> None:
@@ -67,7 +72,7 @@ class FtcObserver(GraphNode):
         ns = self.q[0]
         if self.last_ns is not None and ns <= self.last_ns:
             return
-        start = self.steady.now().nanoseconds
+        start = time.monotonic_ns()
         self.timing.start(start)
         n = self.model.n
         y = np.empty((3, n))
@@ -92,8 +97,8 @@ class FtcObserver(GraphNode):
             )
         self.y_prev = y
         self.last_ns = ns
-        self.send(self.pub, joint_state(ns, self.joint_names, self.x1h, self.x2h))
-        end = self.steady.now().nanoseconds
+        self.send(self.pub, self.est_codec.encode(ns, self.x1h, self.x2h))
+        end = time.monotonic_ns()
         self.last_arrival_ns = end
         self.timing.stop(start, end)
         if not self.lockstep:
@@ -102,7 +107,7 @@ class FtcObserver(GraphNode):
     def statuses(self) -> list[DiagnosticStatus]:
         if self.last_arrival_ns is None:
             return [DiagnosticStatus(level=DiagnosticStatus.STALE, name="ftc_observer: input", message="no sample yet")]
-        age = self.steady.now().nanoseconds - self.last_arrival_ns
+        age = time.monotonic_ns() - self.last_arrival_ns
         if not self.lockstep and age > self.stale_after_ns:
             return [
                 DiagnosticStatus(

@@ -7,6 +7,8 @@ of the real arm provides. In lockstep it owns ``/clock``.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rosgraph_msgs.msg import Clock
@@ -15,7 +17,8 @@ from sensor_msgs.msg import JointState
 from hydraulic_ftc import plant
 from hydraulic_ftc.config import build_plant
 from hydraulic_ftc.nodes.base import COMMAND_QOS, GraphNode, run
-from hydraulic_ftc.nodes.messages import MalformedMessageError, joint_state, read_joint_state, stamp_ns, to_stamp
+from hydraulic_ftc.nodes.codec import JointStateCodec
+from hydraulic_ftc.nodes.messages import MalformedMessageError, to_stamp
 from hydraulic_ftc.params import PLANT
 from hydraulic_ftc.topics import CHAMBER_PRESSURES, GROUND_TRUTH, JOINT_STATES, SPOOL_POSITION, VALVE_COMMAND
 
@@ -28,9 +31,11 @@ class PlantSimulator(GraphNode):
     def __init__(self) -> None:
         super().__init__("plant_simulator")
         self.plant_cfg = build_plant(self.model, self.values)
-        self.command_channels = VALVE_COMMAND.channels(self.joint_names)
-        self.pressure_channels = CHAMBER_PRESSURES.channels(self.joint_names)
-        self.spool_channels = SPOOL_POSITION.channels(self.joint_names)
+        self.command_codec = JointStateCodec(VALVE_COMMAND.channels(self.joint_names))
+        self.q_codec = JointStateCodec(self.joint_names)
+        self.p_codec = JointStateCodec(CHAMBER_PRESSURES.channels(self.joint_names))
+        self.truth_codec = JointStateCodec(self.joint_names, ("position", "velocity", "effort"))
+        self.xs_codec = JointStateCodec(SPOOL_POSITION.channels(self.joint_names))
         self.max_samples = self.values["max_samples"]
         self.command_timeout_ns = round(self.values["command_timeout"] * 1e9)
 
@@ -74,10 +79,10 @@ class PlantSimulator(GraphNode):
             clock.clock = to_stamp(ns)
             self.send(self.pub_clock, clock)
         tau = plant.joint_torque(x, self.model.arm.params, self.model.hp)
-        self.send(self.pub_q, joint_state(ns, self.joint_names, x[0:n]))
-        self.send(self.pub_p, joint_state(ns, self.pressure_channels, x[2 * n : 4 * n]))
-        self.send(self.pub_truth, joint_state(ns, self.joint_names, x[0:n], x[n : 2 * n], tau))
-        self.send(self.pub_xs, joint_state(ns, self.spool_channels, x[4 * n : 5 * n]))
+        self.send(self.pub_q, self.q_codec.encode(ns, x[0:n]))
+        self.send(self.pub_p, self.p_codec.encode(ns, x[2 * n : 4 * n]))
+        self.send(self.pub_truth, self.truth_codec.encode(ns, x[0:n], x[n : 2 * n], tau))
+        self.send(self.pub_xs, self.xs_codec.encode(ns, x[4 * n : 5 * n]))
 
     def step(self, u: np.ndarray) -> None:
         if self.fault != plant.OK:
@@ -92,19 +97,18 @@ class PlantSimulator(GraphNode):
         self.x = x
         self.k += 1
 
-    def on_command(self, msg: JointState) -> None:
+    def on_command(self, data: bytes) -> None:
         if not self.active:
             return
         try:
-            (u,) = read_joint_state(msg, self.command_channels, "position")
+            ns, (u,) = self.command_codec.decode(data)
         except MalformedMessageError as exc:
             self.drop(VALVE_COMMAND.name, str(exc))
             return
         if not self.lockstep:
             self.u = u
-            self.u_arrival_ns = self.steady.now().nanoseconds
+            self.u_arrival_ns = time.monotonic_ns()
             return
-        ns = stamp_ns(msg.header.stamp)
         if ns != self.k * self.model.period_ns:
             self.drop(VALVE_COMMAND.name, f"command for t = {ns} ns while at sample {self.k}")
             return
@@ -116,7 +120,7 @@ class PlantSimulator(GraphNode):
 
     def tick(self, deadline_ns: int) -> None:
         self.publish_sample(self.ros_now_ns())
-        age = None if self.u_arrival_ns is None else self.steady.now().nanoseconds - self.u_arrival_ns
+        age = None if self.u_arrival_ns is None else time.monotonic_ns() - self.u_arrival_ns
         stale = age is None or age > self.command_timeout_ns
         if stale and not self.valve_closed_by_timeout and self.u_arrival_ns is not None:
             self.get_logger().warning("no valve command for the command timeout: closing the valve")

@@ -7,12 +7,15 @@ stamped with that sim time, so the reference is the offline simulator's.
 
 from __future__ import annotations
 
+import time
+
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from hydraulic_ftc.config import build_trajectory
 from hydraulic_ftc.nodes.base import COMMAND_QOS, GraphNode, run
-from hydraulic_ftc.nodes.messages import joint_state, stamp_ns
+from hydraulic_ftc.nodes.codec import JointStateCodec
+from hydraulic_ftc.nodes.messages import stamp_ns
 from hydraulic_ftc.params import TRAJECTORY
 from hydraulic_ftc.topics import REFERENCE
 
@@ -23,27 +26,27 @@ class TrajectoryGenerator(GraphNode):
     def __init__(self) -> None:
         super().__init__("trajectory_generator")
         self.trajectory = build_trajectory(self.values, self.model.n)
-        self.channels = REFERENCE.channels(self.joint_names)
+        self.codec = JointStateCodec(REFERENCE.channels(self.joint_names))
 
     def configure(self) -> None:
         self.pub = self.publisher(JointState, REFERENCE.name)
         if self.lockstep:
-            self.subscription(Clock, "/clock", self.on_clock, COMMAND_QOS)
+            self.subscription(Clock, "/clock", self.on_clock, COMMAND_QOS, raw=False)
 
     def reset(self) -> None:
         self.t0_ns: int | None = None
 
     def publish(self, stamp: int, t_ns: int) -> None:
         ref = self.trajectory.sample(t_ns * 1e-9)
-        self.send(self.pub, joint_state(stamp, self.channels, ref.ravel()))
+        self.send(self.pub, self.codec.encode(stamp, ref.ravel()))
 
     def on_clock(self, msg: Clock) -> None:
         if self.active:
-            start = self.steady.now().nanoseconds
+            start = time.monotonic_ns()
             self.timing.start(start)
             ns = stamp_ns(msg.clock)
             self.publish(ns, ns)
-            self.timing.stop(start, self.steady.now().nanoseconds)
+            self.timing.stop(start, time.monotonic_ns())
 
     def tick(self, deadline_ns: int) -> None:
         now = self.ros_now_ns()
