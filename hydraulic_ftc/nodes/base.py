@@ -254,6 +254,7 @@ def run(node_class: type[GraphNode], args: list[str] | None = None) -> int:
         except HydraulicFtcError as exc:
             print(f"ERROR: {exc}", file=sys.stderr)
             return 2
+        node.reset()  # diagnostics may report before the first activation
         executor = make_executor(node.values["executor"])
         executor.add_node(node)
         if node.values["autostart"]:
