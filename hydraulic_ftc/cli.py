@@ -161,6 +161,7 @@ def cmd_launch(args: argparse.Namespace, console) -> int:  # type: ignore[no-unt
         "mode": args.mode,
         "domain_id": domain,
         "wall_s": result.wall_s,
+        "run_s": result.run_s,
         "messages": result.counts,
         "graph": graph_summary(result),
         "failed_node": result.failed,
@@ -207,9 +208,64 @@ def _number(value: str) -> float | str:
 
 
 def _print_summary(summary: dict, console) -> None:  # type: ignore[no-untyped-def]
-    from rich.pretty import Pretty
+    from rich import box
+    from rich.table import Table
 
-    console.print(Pretty({k: v for k, v in summary.items() if k != "messages"}, expand_all=False))
+    table = Table(title="Run summary", title_justify="left", box=box.SIMPLE_HEAD)
+    for col in ("joint", "settled at [s]", "max|e1| [rad]", "RMS e1 [rad]", "P range [MPa]", "peak |xs| [mm]"):
+        table.add_column(col, justify="left" if col == "joint" else "right")
+    window = summary.get("steady_window_start_s")
+    for joint, j in summary.get("joints", {}).items():
+        steady, p, spool = j["steady_window"], j["pressures"], j["spool"]
+        settled = j.get("settling_time_s")
+        lo = min(p["P1_min_Pa"], p["P2_min_Pa"]) * 1e-6
+        hi = max(p["P1_max_Pa"], p["P2_max_Pa"]) * 1e-6
+        table.add_row(
+            joint,
+            "never" if settled is None else f"{settled:.2f}",
+            _fmt(steady["e1_max_abs_rad"]),
+            _fmt(steady["e1_rms_rad"]),
+            f"{lo:.2f} .. {hi:.2f}",
+            _fmt(spool["xs_max_abs_m"] * 1e3 if spool["xs_max_abs_m"] is not None else None),
+        )
+    console.print(table)
+    console.print(f"steady window: t >= {window} s; settled: |e1| stays below {summary.get('settling_band_rad')} rad")
+    graph = summary.get("graph")
+    if graph:
+        nodes = Table(title="Graph timing", title_justify="left", box=box.SIMPLE_HEAD)
+        for col in (
+            "node",
+            "rate [Hz]",
+            "overruns",
+            "skipped",
+            "jitter p99 [us]",
+            "compute p99 [us]",
+            "latency p99 [us]",
+        ):
+            nodes.add_column(col, justify="left" if col == "node" else "right")
+        for name, v in graph["nodes"].items():
+            nodes.add_row(
+                name,
+                _fmt(v.get("rate_hz")),
+                _fmt(v.get("overruns")),
+                _fmt(v.get("skipped_periods")),
+                _fmt(v.get("period_jitter_us_p99")),
+                _fmt(v.get("compute_us_p99")),
+                _fmt(v.get("latency_us_p99")),
+            )
+        console.print(nodes)
+        lost = {t: m["lost"] for t, m in graph["messages"].items() if m["lost"]}
+        console.print(f"messages lost between publishers and the recorder: {lost or 'none'}")
+    for fault in summary.get("faults", []):
+        console.print(f"[red]fault[/red]: {fault}")
+
+
+def _fmt(value: object) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    return str(value)
 
 
 def build_parser() -> argparse.ArgumentParser:

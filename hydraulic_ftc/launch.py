@@ -99,7 +99,8 @@ class LaunchResult:
     counts: dict[str, int]
     diagnostics: dict[str, dict[str, str]]  # status name -> key/values (+ level, message) of the last report
     failed: str | None  # which node died, if any
-    wall_s: float
+    wall_s: float  # the whole launch, start-up and shutdown included
+    run_s: float  # from activating the plant to the end of the run
 
 
 class GraphLauncher:
@@ -286,12 +287,15 @@ class GraphLauncher:
             )
             self._wait(
                 "the recorder to match every publisher",
-                lambda: all(t in recorder.subscribed() for t in topics if t != DIAGNOSTICS),
+                # a replacement (a driver) need not publish the simulation-only topics
+                lambda: all(t in recorder.subscribed() for t in topics if node.count_publishers(t) > 0),
                 30.0,
             )
             for role in managed:  # the plant last: its activation starts the loop
                 self._transition(node, clients, role, Transition.TRANSITION_ACTIVATE, "activate")
+            run_start = time.monotonic()
             self._run_for(recorder)
+            self.run_s = time.monotonic() - run_start
             for role in managed[::-1]:
                 self._transition(node, clients, role, Transition.TRANSITION_DEACTIVATE, "deactivate")
             self._settle_diagnostics([self.ros_name(r) for r in managed])
@@ -307,7 +311,9 @@ class GraphLauncher:
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown(context=context)
-            self.result = LaunchResult(counts, dict(self.diagnostics), failed, time.monotonic() - started)
+            self.result = LaunchResult(
+                counts, dict(self.diagnostics), failed, time.monotonic() - started, getattr(self, "run_s", float("nan"))
+            )
         return self.result
 
     @staticmethod

@@ -143,7 +143,8 @@ def fault_events(trace: Trace) -> list[dict[str, Any]]:
         ends = np.concatenate((change, [status.size]))
         for a, b in zip(starts, ends, strict=True):
             code = int(status[a])
-            if code != ctl.OK:
+            # Negative codes are not faults: a graph bag has no command for that sample (see run_reader).
+            if code > ctl.OK:
                 events.append({
                     "source": "controller",
                     "status": code,
@@ -247,6 +248,7 @@ def summarize(
         "rate_hz": float(cfg.model.rate_hz),
         "samples": int(t.shape[0]),
         "valid_samples": int(trace.n_ok),
+        "samples_without_command": int(np.sum(np.asarray(trace.ctrl_status[: trace.n_ok]) < 0)),
         "settling_band_rad": float(band_rad),
         "steady_window_start_s": float(window_start),
         "Ps_Pa": float(hp.Ps),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import importlib.util
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -11,6 +12,9 @@ from typing import Any
 
 import pytest
 import yaml
+
+# Graphs in these tests talk over loopback only, each on its own ROS_DOMAIN_ID, so parallel runs never meet.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if importlib.util.find_spec("hydraulic_ftc") is None:  # not installed: use the source tree

@@ -56,10 +56,14 @@ COMMAND_QOS = QoSProfile(
 
 
 def latest_sample_qos(lockstep: bool) -> QoSProfile:
-    """Subscriptions to sensor streams keep the latest sample; lockstep also needs every one."""
+    """Subscriptions to sensor streams: keep the newest samples, best effort in realtime.
+
+    Best effort never waits for a retransmission of an old sample; a short queue
+    keeps a momentary delay from losing one. Lockstep needs every sample: reliable.
+    """
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=1 if not lockstep else 10,
+        depth=10,
         reliability=ReliabilityPolicy.RELIABLE if lockstep else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.VOLATILE,
     )

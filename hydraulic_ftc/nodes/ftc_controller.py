@@ -58,10 +58,12 @@ class FtcController(GraphNode):
         self.subscription(JointState, REFERENCE.name, self.on_reference, qos)
 
     def reset(self) -> None:
-        self.q: tuple[int, np.ndarray] | None = None
-        self.p: tuple[int, np.ndarray] | None = None
-        self.est: tuple[int, np.ndarray] | None = None
-        self.ref: tuple[int, np.ndarray] | None = None
+        # Recent inputs by stamp: the pieces of one sample arrive on four topics in any order,
+        # and a new sample's angles may arrive before the previous sample's estimate.
+        self.q: dict[int, np.ndarray] = {}
+        self.p: dict[int, np.ndarray] = {}
+        self.est: dict[int, np.ndarray] = {}
+        self.ref: dict[int, np.ndarray] = {}
         self.last_ns: int | None = None
         self.last_sensor_arrival_ns: int | None = None
         self.status = ctl.OK
@@ -80,46 +82,53 @@ class FtcController(GraphNode):
     def on_joint_states(self, data: bytes) -> None:
         got = self._read(JOINT_STATES.name, data)
         if got:
-            self.q = (got[0], got[1][0])
+            _keep(self.q, got[0], got[1][0])
             self.last_sensor_arrival_ns = time.monotonic_ns()
-            self.update()
+            self.update(got[0])
 
     def on_pressures(self, data: bytes) -> None:
         got = self._read(CHAMBER_PRESSURES.name, data)
         if got:
-            self.p = (got[0], got[1][0])
-            self.update()
+            _keep(self.p, got[0], got[1][0])
+            self.update(got[0])
 
     def on_estimate(self, data: bytes) -> None:
         got = self._read(OBSERVER_STATES.name, data)
         if got:
-            self.est = (got[0], got[1][1])
-            self.update()
+            _keep(self.est, got[0], got[1][1])
+            self.update(got[0])
 
     def on_reference(self, data: bytes) -> None:
         got = self._read(REFERENCE.name, data)
         if got:
-            self.ref = (got[0], got[1][0].reshape(4, self.model.n))
-            self.update()
+            _keep(self.ref, got[0], got[1][0].reshape(4, self.model.n))
+            if self.lockstep:
+                self.update(got[0])
 
     # -- the law -----------------------------------------------------------
-    def update(self) -> None:
-        if not self.active or self.q is None or self.p is None or self.est is None or self.ref is None:
+    def update(self, ns: int) -> None:
+        """Run the law for sample ``ns`` once all its pieces are in (and it is newer than the last one)."""
+        if not self.active or (self.last_ns is not None and ns <= self.last_ns):
             return
-        ns = self.q[0]
-        if self.p[0] != ns or self.est[0] != ns or (self.lockstep and self.ref[0] != ns):
+        if ns not in self.q or ns not in self.p or ns not in self.est:
             return
-        if self.last_ns is not None and ns <= self.last_ns:
+        if self.lockstep:
+            if ns not in self.ref:
+                return
+            ref = self.ref[ns]
+        elif self.ref:
+            ref = self.ref[next(reversed(self.ref))]  # realtime: the latest reference
+        else:
             return
         start = time.monotonic_ns()
         self.timing.start(start)
         m, n = self.model, self.model.n
         u, xs, e1, e2, xi, v, status = ctl.ftc_law(
-            self.q[1],
-            self.est[1],
-            self.p[1][:n],
-            self.p[1][n:],
-            self.ref[1],
+            self.q[ns],
+            self.est[ns],
+            self.p[ns][:n],
+            self.p[ns][n:],
+            ref,
             m.arm.params,
             m.hp,
             m.vp,
@@ -182,6 +191,16 @@ class FtcController(GraphNode):
         return [
             DiagnosticStatus(level=DiagnosticStatus.OK, name="ftc_controller: law", message="tracking", values=values)
         ]
+
+
+_KEEP = 16
+
+
+def _keep(buffer: dict[int, np.ndarray], ns: int, value: np.ndarray) -> None:
+    """Insert ``value`` at stamp ``ns`` and keep only the newest few samples."""
+    buffer[ns] = value
+    while len(buffer) > _KEEP:
+        del buffer[next(iter(buffer))]
 
 
 def main(args: list[str] | None = None) -> int:

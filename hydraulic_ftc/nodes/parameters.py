@@ -57,6 +57,18 @@ def declare(node: Node, specs: tuple[ParamSpec, ...]) -> dict[str, Any]:
     typing) or a value outside what the spec allows.
     """
     values: dict[str, Any] = {}
+    common = {s.name for s in COMMON}
+    # rclpy silently drops an override that violates a descriptor's range and keeps the default;
+    # check the given values first, so a bad value stops the node instead of being ignored.
+    overrides = getattr(node, "_parameter_overrides", {})
+    for spec in (*COMMON, *specs):
+        if spec.name in overrides and overrides[spec.name].type_ != Parameter.Type.NOT_SET:
+            given = overrides[spec.name].value
+            try:
+                spec.check(list(given) if isinstance(given, (list, tuple)) or hasattr(given, "tolist") else given)
+            except ParameterError as exc:
+                name = spec.name if spec.name in common else f"{node.get_name()}.{spec.name}"
+                raise ParameterError(name, exc.value, exc.allowed) from None
     for spec in (*COMMON, *specs):
         _, ptype = _TYPES[spec.kind]
         try:

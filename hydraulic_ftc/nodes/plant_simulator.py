@@ -112,11 +112,14 @@ class PlantSimulator(GraphNode):
         if ns != self.k * self.model.period_ns:
             self.drop(VALVE_COMMAND.name, f"command for t = {ns} ns while at sample {self.k}")
             return
-        if self.max_samples and self.k + 1 >= self.max_samples:
-            self.finished = True
+        if self.fault != plant.OK or (self.max_samples and self.k + 1 >= self.max_samples):
+            self.finished = True  # a faulted plant holds still; re-sending its sample would loop forever
             return
+        start = time.monotonic_ns()
+        self.timing.start(start)
         self.step(u)
         self.publish_sample(self.k * self.model.period_ns)
+        self.timing.stop(start, time.monotonic_ns())
 
     def tick(self, deadline_ns: int) -> None:
         self.publish_sample(self.ros_now_ns())

@@ -2,10 +2,10 @@
 
 It imports nothing from hydraulic_ftc: it integrates its own, simpler plant
 (no Coriolis terms, no leakage, no valve lag, an unregularised orifice root,
-explicit Euler at the sample rate) and speaks the contract's topics, QoS,
+semi-implicit Euler at the sample rate) and speaks the contract's topics, QoS,
 stamps, command timeout and diagnostics. ``--pause-at T --pause-for D`` stops
-the sensor stream for D seconds at T seconds, to exercise the controller's
-watchdog.
+the sensor stream for D seconds, T seconds after the first command arrived, to
+exercise the controller's watchdog.
 
 usage: simple_arm_driver.py --params FILE [--pause-at T --pause-for D]
 """
@@ -77,6 +77,10 @@ class SimpleArm:
         tau = [J[i] * (h["A1"] * self.P1[i] - h["A2"] * self.P2[i]) - G[i] for i in range(2)]
         det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
         qdd = [(M[1][1] * tau[0] - M[0][1] * tau[1]) / det, (M[0][0] * tau[1] - M[1][0] * tau[0]) / det]
+        # semi-implicit Euler: velocities first, then pressures and angles from the new velocities,
+        # which keeps the undamped hydraulic oscillation from growing step by step
+        for i in range(2):
+            self.qd[i] += dt * qdd[i]
         y = self.lengths(self.q)
         for i in range(2):
             xs = max(-xs_max, min(xs_max, ks * u[i]))
@@ -95,7 +99,6 @@ class SimpleArm:
             self.P2[i] += dt * h["beta_e"] / V2 * (h["A2"] * yd - Q2)
         for i in range(2):
             self.q[i] += dt * self.qd[i]
-            self.qd[i] += dt * qdd[i]
 
 
 class Driver(Node):
@@ -118,18 +121,19 @@ class Driver(Node):
         self.pub_p = self.create_publisher(JointState, "/chamber_pressures", SENSORS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(JointState, "/valve_command", self.on_command, COMMANDS)
-        self.t0 = time.monotonic()
+        self.first_command: float | None = None
 
     def on_command(self, msg: JointState) -> None:
         if list(msg.name) == self.command_names and len(msg.position) == 2 and all(map(math.isfinite, msg.position)):
             self.u = list(msg.position)
             self.last_command = time.monotonic()
+            self.first_command = self.first_command or self.last_command
 
     def tick(self) -> None:
         now = time.monotonic()
         stale = self.last_command is None or now - self.last_command > self.timeout
-        t = now - self.t0
-        if not self.pause[0] <= t < self.pause[1]:
+        t = now - (self.first_command or now)  # the pause is timed from the loop's closing
+        if not (self.first_command and self.pause[0] <= t < self.pause[1]):
             stamp = self.get_clock().now().to_msg()
             q = JointState(name=self.names, position=list(self.arm.q))
             q.header.stamp = stamp

@@ -1,0 +1,297 @@
+"""The node graph on real DDS: lockstep equals offline, realtime closes the loop, the driver swap,
+bad parameters, the watchdog and a killed node. Every graph runs on its own ROS_DOMAIN_ID."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hydraulic_ftc.bag.run_reader import read_run_dir
+from hydraulic_ftc.config import load_config
+from hydraulic_ftc.launch import GraphLauncher, Replacement
+from hydraulic_ftc.topics import RUN_TOPICS, VALVE_COMMAND
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "default.yaml"
+BIN = Path(sys.executable).parent
+DRIVER = Path(__file__).resolve().parent / "drivers" / "simple_arm_driver.py"
+
+# Domains 200-229 belong to this file; each graph takes its own.
+_DOMAINS = iter(range(200, 230))
+
+
+def _env(domain: int) -> dict[str, str]:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _cli(*args: str, domain: int, timeout: float = 180.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(BIN / "hydraulic-ftc"), *args], capture_output=True, text=True, env=_env(domain), timeout=timeout
+    )
+
+
+@pytest.fixture(scope="module")
+def lockstep_and_offline(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("lockstep")
+    domain = next(_DOMAINS)
+    launched = _cli(
+        "launch",
+        "--config",
+        str(CONFIG),
+        "--mode",
+        "lockstep",
+        "--duration",
+        "5",
+        "--output",
+        str(base / "graph"),
+        "--domain-id",
+        str(domain),
+        domain=domain,
+    )
+    assert launched.returncode == 0, launched.stdout + launched.stderr
+    simulated = _cli(
+        "simulate", "--config", str(CONFIG), "--duration", "5", "--output", str(base / "offline"), domain=domain
+    )
+    assert simulated.returncode == 0, simulated.stdout + simulated.stderr
+    return base / "graph", base / "offline"
+
+
+def test_lockstep_bag_equals_the_offline_simulation(lockstep_and_offline: tuple[Path, Path]) -> None:
+    graph, offline = lockstep_and_offline
+    _, a = read_run_dir(graph)
+    _, b = read_run_dir(offline)
+    assert a.stamps_ns.shape == b.stamps_ns.shape == (5000,)
+    np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
+    for field in ("state", "xhat", "ctrl", "refs", "tau"):
+        np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=0, atol=1e-9, err_msg=field)
+
+
+def test_lockstep_records_every_sample_and_converges(lockstep_and_offline: tuple[Path, Path]) -> None:
+    graph, _ = lockstep_and_offline
+    summary = json.loads((graph / "summary.json").read_text())
+    for topic in RUN_TOPICS:
+        assert summary["messages"][topic.name] == 5000, topic.name
+    assert all(m["lost"] == 0 for m in summary["graph"]["messages"].values()), summary["graph"]["messages"]
+    _, trace = read_run_dir(graph)
+    e1 = np.abs(trace.ctrl[:, 2])
+    assert e1[-100:].max() < 0.1 * e1[0].max(), "the tracking error converges"
+    assert e1[-100:].max() < e1[2400:2500].max(), "and keeps shrinking"
+    assert (graph / "figures" / "fig3_tracking_errors.png").stat().st_size > 0
+
+
+def test_realtime_graph_runs_every_topic_at_its_rate_and_closes_the_loop(tmp_path: Path) -> None:
+    domain = next(_DOMAINS)
+    run = _cli(
+        "launch",
+        "--config",
+        str(CONFIG),
+        "--mode",
+        "realtime",
+        "--duration",
+        "4",
+        "--output",
+        str(tmp_path / "rt"),
+        "--domain-id",
+        str(domain),
+        domain=domain,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    summary = json.loads((tmp_path / "rt" / "summary.json").read_text())
+    nodes = summary["graph"]["nodes"]
+    # A loaded 2-core CI machine does not hold 1 kHz exactly (see benchmarks/); every stream must still flow.
+    for name in ("plant_simulator", "trajectory_generator", "ftc_observer", "ftc_controller"):
+        assert nodes[name]["rate_hz"] > 300.0, (name, nodes[name])
+    for topic in RUN_TOPICS:
+        assert summary["messages"][topic.name] > 1000, topic.name
+    # The loop is closed: commands answer sensor samples, by stamp.
+    _, trace = read_run_dir(tmp_path / "rt")
+    answered = np.isfinite(trace.ctrl[:, 0, 0])
+    assert answered.mean() > 0.5, answered.mean()
+
+
+def test_driver_swap_runs_observer_controller_and_trajectory_unchanged(tmp_path: Path) -> None:
+    cfg = load_config(CONFIG)
+    domain = next(_DOMAINS)
+    driver = Replacement([sys.executable, str(DRIVER), "--params", str(CONFIG)], node_name="arm_driver")
+    launcher = GraphLauncher(
+        cfg, CONFIG, "realtime", 3.0, tmp_path, domain, replacements={"plant_simulator": driver}, log=lambda _: None
+    )
+    result = launcher.run()
+    assert result.failed is None
+    counts = result.counts
+    assert counts["/joint_states"] > 1000 and counts["/observer/joint_states"] > 1000, counts
+    assert counts[VALVE_COMMAND.name] > 1000, counts
+    assert "arm_driver: loop" in result.diagnostics
+    # The controller answers the driver's samples by their stamps, with finite commands, and the
+    # driver saw them in time (its valve status is "commanded", not the command timeout).
+    q = read_joint_states_by_stamp(tmp_path / "bag", "/joint_states", "position")
+    qhat = read_joint_states_by_stamp(tmp_path / "bag", "/observer/joint_states", "velocity")
+    u = read_joint_states_by_stamp(tmp_path / "bag", VALVE_COMMAND.name, "position")
+    # An unmanaged driver publishes from its start; the others join once activated.
+    running = [s for s in q if s >= min(qhat)]
+    assert len(running) > 1000
+    assert len(set(running) & set(qhat)) > 0.5 * len(running)
+    assert len(set(running) & set(u)) > 0.5 * len(running)
+    assert all(np.all(np.isfinite(v)) for v in (*u.values(), *qhat.values()))
+    assert result.diagnostics["arm_driver: valve"]["message"] == "commanded"
+
+
+@pytest.mark.parametrize(
+    ("node", "section", "key", "value", "name"),
+    [
+        ("ftc_controller", "ftc_controller", "alpha", 1.5, "ftc_controller.alpha"),
+        ("ftc_observer", "ftc_observer", "sigma", 0.4, "ftc_observer.sigma"),
+        ("plant_simulator", "/**", "rate_hz", -5.0, "rate_hz"),
+        ("ftc_controller", "ftc_controller", "gains", [4.0, 1.0, 1.0], "ftc_controller.gains"),
+        ("trajectory_generator", "trajectory_generator", "kind", "circle", "trajectory_generator.kind"),
+        ("plant_simulator", "plant_simulator", "initial_positions", [1.3, 2.7, 0.0], "initial_positions"),
+    ],
+)
+def test_bad_parameter_is_refused_at_start_up_with_its_name(
+    tmp_path: Path, node: str, section: str, key: str, value: object, name: str
+) -> None:
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc[section]["ros__parameters"][key] = value
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    proc = subprocess.run(
+        [str(BIN / node), "--ros-args", "--params-file", str(bad)],
+        capture_output=True,
+        text=True,
+        env=_env(next(_DOMAINS)),
+        timeout=60,
+    )
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert proc.stderr.startswith("ERROR: parameter") and name in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_config_is_refused_by_the_launcher(tmp_path: Path) -> None:
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["ftc_controller"]["ros__parameters"]["alpha"] = 0.0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    domain = next(_DOMAINS)
+    run = _cli("launch", "--config", str(bad), "--duration", "1", "--output", str(tmp_path / "o"), domain=domain)
+    assert run.returncode == 2
+    assert "ftc_controller.alpha" in run.stderr
+
+
+def test_watchdog_gives_the_safe_output_and_recovers(tmp_path: Path) -> None:
+    cfg = load_config(CONFIG)
+    domain = next(_DOMAINS)
+    driver = Replacement(
+        [sys.executable, str(DRIVER), "--params", str(CONFIG), "--pause-at", "1.5", "--pause-for", "0.3"],
+        node_name="arm_driver",
+    )
+    launcher = GraphLauncher(
+        cfg, CONFIG, "realtime", 3.0, tmp_path, domain, replacements={"plant_simulator": driver}, log=lambda _: None
+    )
+    result = launcher.run()
+    assert result.failed is None
+    commands = read_joint_states_by_stamp(tmp_path / "bag", VALVE_COMMAND.name, "position")
+    sensors = np.array(sorted(read_joint_states_by_stamp(tmp_path / "bag", "/joint_states", "position")))
+    gap = int(np.argmax(np.diff(sensors)))
+    pause = (sensors[gap], sensors[gap + 1])
+    assert 0.25 < (pause[1] - pause[0]) * 1e-9 < 0.5, "the driver paused its sensor stream for 0.3 s"
+    # During the pause the controller's deadline loop sends the safe output, stamped with its own time.
+    during = [s for s in commands if pause[0] < s < pause[1]]
+    assert len(during) >= 100, len(during)
+    assert all(np.all(commands[s] == 0.0) for s in during)
+    # and it recovered: after the pause, commands answer sensor samples again
+    after = set(sensors[sensors > pause[1]]) & set(commands)
+    assert len(after) > 100
+    law = result.diagnostics["ftc_controller: law"]
+    assert law["level"] != "STALE" and "stale" not in law["message"], law
+    assert int(result.diagnostics["ftc_controller: law"]["watchdog_trips"]) >= 1
+
+
+def _wait_for_message(domain: int, topic: str, timeout: float) -> bool:
+    """True once a message arrives on ``topic`` in ``domain``: the graph is really running."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        node = rclpy.create_node("test_probe", context=context)
+        got: list[bool] = []
+        node.create_subscription(
+            JointState,
+            topic,
+            lambda _: got.append(True),
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+        )
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = time.monotonic() + timeout
+        while not got and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        node.destroy_node()
+        return bool(got)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Path) -> None:
+    domain = next(_DOMAINS)
+    proc = subprocess.Popen(
+        [
+            str(BIN / "hydraulic-ftc"),
+            "launch",
+            "--config",
+            str(CONFIG),
+            "--duration",
+            "60",
+            "--output",
+            str(tmp_path / "k"),
+            "--domain-id",
+            str(domain),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(domain),
+    )
+    try:
+        assert _wait_for_message(domain, "/observer/joint_states", 90.0), "the graph did not come up"
+        victim = next(
+            p
+            for p in subprocess.run(
+                ["pgrep", "-f", str(BIN / "ftc_observer")], capture_output=True, text=True
+            ).stdout.split()
+        )
+        os.kill(int(victim), signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, stdout + stderr
+    assert "node 'ftc_observer' exited" in stderr, stderr
+    assert (tmp_path / "k" / "bag" / "metadata.yaml").exists(), "what was recorded must be kept"
+    assert (tmp_path / "k" / "logs" / "plant_simulator.log").exists()
+
+
+def read_joint_states_by_stamp(bag: Path, topic: str, field: str) -> dict[int, np.ndarray]:
+    """``stamp [ns] -> field`` of every JointState on ``topic``, read with rosbags (not our reader)."""
+    from rosbags.highlevel import AnyReader
+
+    out: dict[int, np.ndarray] = {}
+    with AnyReader([bag]) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        for conn, _, raw in reader.messages(connections=connections):
+            msg = reader.deserialize(raw, conn.msgtype)
+            out[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = np.asarray(getattr(msg, field))
+    return out
