@@ -18,8 +18,9 @@ $(STAMP): requirements.txt setup.py package.xml
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+# The main job: the ROS 2 node graph, one process per node, in real time, recorded to a run directory.
 demo: $(STAMP)
-	$(BIN)/hydraulic-ftc simulate --config $(CONFIG) --duration $(DURATION) --output $(OUTPUT)
+	$(BIN)/hydraulic-ftc launch --config $(CONFIG) --mode realtime --duration $(DURATION) --output $(OUTPUT)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
