@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
 
-from hydraulic_ftc.errors import HydraulicFtcError, InfeasibleError
+from hydraulic_ftc.errors import ConfigError, HydraulicFtcError, InfeasibleError, ParameterError
 from hydraulic_ftc.rundir import copy_params, fresh_dir, write_products
 
 DEFAULT_DURATION = 20.0
@@ -339,9 +339,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args, console))
-    except HydraulicFtcError as exc:
+    except (ParameterError, ConfigError) as exc:
         print(f"ERROR: {exc}", file=sys.stderr)
-        return 2 if not isinstance(exc, InfeasibleError) else 1
+        return 2
+    except HydraulicFtcError as exc:  # infeasible reference, a node that died, a fault
+        print(f"ERROR: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -249,7 +249,7 @@ class GraphLauncher:
         from diagnostic_msgs.msg import DiagnosticArray
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
-        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.experimental import EventsExecutor
         from rclpy.signals import SignalHandlerOptions
 
         from hydraulic_ftc.bag.recorder import BagRecorder
@@ -258,7 +258,7 @@ class GraphLauncher:
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node(LAUNCHER_NODE, context=context)
-        executor = SingleThreadedExecutor(context=context)
+        executor = EventsExecutor(context=context)  # half the recorder's CPU of the single-threaded one
         executor.add_node(node)
         spinner = threading.Thread(target=self._spin, args=(executor, context), daemon=True)
         node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, 100)

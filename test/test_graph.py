@@ -295,3 +295,50 @@ def read_joint_states_by_stamp(bag: Path, topic: str, field: str) -> dict[int, n
             msg = reader.deserialize(raw, conn.msgtype)
             out[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = np.asarray(getattr(msg, field))
     return out
+
+
+def test_namespace_and_remapping_apply_to_the_graph_topics() -> None:
+    """``__ns`` moves a node's topics, ``-r`` renames one; /diagnostics stays global."""
+    import rclpy
+
+    domain = next(_DOMAINS)
+    proc = subprocess.Popen(
+        [
+            str(BIN / "plant_simulator"),
+            "--ros-args",
+            "--params-file",
+            str(CONFIG),
+            "-r",
+            "__ns:=/arm1",
+            "-r",
+            "chamber_pressures:=pressures",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=_env(domain),
+    )
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        node = rclpy.create_node("test_probe", context=context)
+        expected = {
+            "/arm1/joint_states",
+            "/arm1/pressures",
+            "/arm1/plant/ground_truth",
+            "/arm1/valve_command",
+            "/diagnostics",
+        }
+        deadline = time.monotonic() + 60
+        seen: set[str] = set()
+        while not expected <= seen and time.monotonic() < deadline:
+            time.sleep(0.1)
+            seen = {name for name, _ in node.get_topic_names_and_types()}
+        assert expected <= seen, seen
+        assert "/joint_states" not in seen and "/arm1/chamber_pressures" not in seen
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+    assert proc.returncode == 0

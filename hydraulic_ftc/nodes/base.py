@@ -39,11 +39,11 @@ from hydraulic_ftc.nodes.parameters import declare
 from hydraulic_ftc.params import COMMON, ParamSpec
 from hydraulic_ftc.timing import LoopTiming
 
-# Publishers offer a deep reliable history so that a recorder misses nothing; the
-# control nodes subscribe to the latest sample only.
+# Publishers offer a deep reliable history (1 s at 1 kHz), so that a recorder that falls
+# behind for a moment misses nothing; the control nodes subscribe to the newest samples.
 SENSOR_OFFER = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=100,
+    depth=1000,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
@@ -69,7 +69,13 @@ def latest_sample_qos(lockstep: bool) -> QoSProfile:
     )
 
 
-LEVEL_NAMES = {b"\x00": "OK", b"\x01": "WARN", b"\x02": "ERROR", b"\x03": "STALE"}
+GLOBAL_TOPICS = ("/clock", "/diagnostics")
+
+
+def _relative(topic: str) -> str:
+    """Graph topics are relative, so ``__ns`` moves a whole arm's graph; /clock and /diagnostics stay global."""
+    return topic if topic in GLOBAL_TOPICS else topic.lstrip("/")
+
 
 
 class GraphNode(LifecycleNode):
@@ -150,13 +156,13 @@ class GraphNode(LifecycleNode):
 
     # -- helpers -----------------------------------------------------------
     def publisher(self, msg_type: type, topic: str, qos: QoSProfile = SENSOR_OFFER):  # type: ignore[no-untyped-def]
-        pub = self.create_publisher(msg_type, topic, qos)
+        pub = self.create_publisher(msg_type, _relative(topic), qos)
         self._resources.append(pub)
         return pub
 
     def subscription(self, msg_type: type, topic: str, callback: Callable, qos: QoSProfile, raw: bool = True):  # type: ignore[no-untyped-def]
         """A subscription; ``raw``: the callback gets CDR bytes, for a :class:`JointStateCodec`."""
-        sub = self.create_subscription(msg_type, topic, callback, qos, raw=raw)
+        sub = self.create_subscription(msg_type, _relative(topic), callback, qos, raw=raw)
         self._resources.append(sub)
         return sub
 

@@ -45,7 +45,7 @@ class PlantSimulator(GraphNode):
         self.pub_truth = self.publisher(JointState, GROUND_TRUTH.name)
         self.pub_xs = self.publisher(JointState, SPOOL_POSITION.name)
         self.pub_clock = self.publisher(Clock, "/clock", COMMAND_QOS) if self.lockstep else None
-        self.subscription(JointState, VALVE_COMMAND.name, self.on_command, COMMAND_QOS)
+        self.sub_command = self.subscription(JointState, VALVE_COMMAND.name, self.on_command, COMMAND_QOS)
 
     def reset(self) -> None:
         self.x = self.plant_cfg.x0.copy()
@@ -65,7 +65,7 @@ class PlantSimulator(GraphNode):
 
     def _start_when_matched(self) -> None:
         subscribed = all(p.get_subscription_count() > 0 for p in (self.pub_q, self.pub_p, self.pub_clock))
-        if subscribed and self.count_publishers(VALVE_COMMAND.name) > 0:
+        if subscribed and self.sub_command.get_publisher_count() > 0:
             self.destroy_timer(self._start_timer)
             self.publish_sample(0)
 
