@@ -34,7 +34,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "hydraulic-ftc = hydraulic_ftc.cli:main",
+            "hydraulic-ftc = hydraulic_ftc.cli:entry",
             "plant_simulator = hydraulic_ftc.nodes.plant_simulator:main",
             "ftc_observer = hydraulic_ftc.nodes.ftc_observer:main",
             "ftc_controller = hydraulic_ftc.nodes.ftc_controller:main",

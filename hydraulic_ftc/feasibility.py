@@ -10,12 +10,15 @@ opening is what the flow A1 yL' (or A2 yL') needs through that pressure drop.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from hydraulic_ftc.arm import Array
+from hydraulic_ftc._numba import jit
+from hydraulic_ftc.arm import Array, arm_dynamics
 from hydraulic_ftc.config import Config
 from hydraulic_ftc.hydraulics import max_force, split_force, stroke_limits
+from hydraulic_ftc.linalg import matvec, solve_transposed
 
 
 @dataclass(frozen=True)
@@ -69,25 +72,34 @@ def _check(joint: str, quantity: str, unit: str, needed: Array, lo: float, hi: f
     return Check(joint, quantity, unit, float(needed.min()), float(needed.max()), lo, hi, float(t[worst]))
 
 
-def check_feasibility(cfg: Config, duration: float, min_jacobian: float | None = None) -> FeasibilityReport:
-    """Evaluate the reference over ``[0, duration]`` at the control rate."""
-    m = cfg.model
-    arm, hp, n = m.arm, m.hp, m.n
-    j_min = cfg.controller.gains.j_min if min_jacobian is None else min_jacobian
-    N = max(round(duration / m.dt), 1)
-    t = np.arange(N) * m.dt
-    refs = cfg.trajectory.samples(t)
+@jit
+def inverse_dynamics(refs: Array, ap: Any, yL_ref: Array) -> tuple[Array, Array, Array, Array]:
+    """Per sample of ``refs`` (N, 4, n): cylinder force F [N], J_ii [m/rad], stroke y [m] and yL' [m/s]."""
+    N, _, n = refs.shape
     F = np.empty((N, n))
     Jd = np.empty((N, n))
     y = np.empty((N, n))
     yd = np.empty((N, n))
     for k in range(N):
         q, qd, qdd = refs[k, 0], refs[k, 1], refs[k, 2]
-        M, c, G, yL, J = arm.dynamics(q, qd)
-        F[k] = np.linalg.solve(J.T, M @ qdd + c + G)
-        Jd[k] = np.diag(J)
-        y[k] = yL - m.yL_ref
-        yd[k] = J @ qd
+        M, c, G, yL, J = arm_dynamics(ap, q, qd)
+        F[k] = solve_transposed(J, matvec(M, qdd) + c + G)
+        for i in range(n):
+            Jd[k, i] = J[i, i]
+        y[k] = yL - yL_ref
+        yd[k] = matvec(J, qd)
+    return F, Jd, y, yd
+
+
+def check_feasibility(cfg: Config, duration: float, min_jacobian: float | None = None) -> FeasibilityReport:
+    """Evaluate the reference over ``[0, duration]`` at the control rate."""
+    m = cfg.model
+    arm, hp = m.arm, m.hp
+    j_min = cfg.controller.gains.j_min if min_jacobian is None else min_jacobian
+    N = max(round(duration / m.dt), 1)
+    t = np.arange(N) * m.dt
+    refs = cfg.trajectory.samples(t)
+    F, Jd, y, yd = inverse_dynamics(refs, arm.params, m.yL_ref)
     angle = arm.singularity_distance(refs[:, 0])
     P1, P2 = split_force(F, hp.Ps + hp.Pr, hp)
     # Flow through the metering edge that feeds the moving piston: Q = kq |xs| sqrt(drop).
