@@ -125,13 +125,13 @@ def cmd_launch(args: argparse.Namespace, console) -> int:  # type: ignore[no-unt
     from hydraulic_ftc.bag.run_reader import read_run_dir
     from hydraulic_ftc.config import load_config
     from hydraulic_ftc.launch import GraphLauncher, LaunchError, default_domain_id
-    from hydraulic_ftc.simulation import simulate
+    from hydraulic_ftc.warmup import warm_up
 
     cfg = load_config(args.config)
     _run_check(cfg, args.duration, console, quiet_ok=True)
     out = fresh_dir(args.output or _default_output(args.mode))
     copy_params(args.config, out)
-    simulate(cfg, 10 * cfg.model.dt)  # compile or load the kernels once, not in four nodes at a time
+    warm_up(cfg.model, cfg.plant.x0, cfg.trajectory)  # compile or load once, not in four nodes at a time
     domain = args.domain_id if args.domain_id is not None else default_domain_id()
     console.print(f"launching the {args.mode} graph on ROS_DOMAIN_ID={domain} for {args.duration:g} s -> {out}/")
     error: LaunchError | None = None

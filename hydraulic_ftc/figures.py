@@ -207,8 +207,17 @@ def _finish(sheet: _Sheet, axes: Array, trace: Trace, path: Path) -> Path:
     for ax in axes.flat:
         ax.set_xlim(0.0, T)
         if bad.any():
-            ax.fill_between(t, 0.0, 1.0, where=bad, step="post", color=FAULT_COLOR, alpha=0.18, linewidth=0,
-                            transform=ax.get_xaxis_transform())
+            ax.fill_between(
+                t,
+                0.0,
+                1.0,
+                where=bad,
+                step="post",
+                color=FAULT_COLOR,
+                alpha=0.18,
+                linewidth=0,
+                transform=ax.get_xaxis_transform(),
+            )
         if trace.n_ok < trace.t.shape[0]:
             ax.axvline(trace.t[trace.n_ok], color=FAULT_COLOR, linewidth=1.3)
     notes = []
@@ -229,8 +238,16 @@ def _letters(rows: int, cols: int) -> Array:
 def _ref_line(ax: Axes, y: float, text: str, above: bool = True, right: bool = False) -> None:
     """A dashed horizontal reference line with a small label at one end (cheaper than a legend)."""
     ax.axhline(y, **REF_STYLE)
-    ax.text(0.992 if right else 0.008, y, text, transform=ax.get_yaxis_transform(), fontsize=7.5, color="0.25",
-            va="bottom" if above else "top", ha="right" if right else "left")
+    ax.text(
+        0.992 if right else 0.008,
+        y,
+        text,
+        transform=ax.get_yaxis_transform(),
+        fontsize=7.5,
+        color="0.25",
+        va="bottom" if above else "top",
+        ha="right" if right else "left",
+    )
 
 
 def _fig3_tracking_errors(
@@ -263,12 +280,27 @@ def _fig3_tracking_errors(
         if ts[j] is not None:
             ax.axvline(ts[j], color="0.15", linestyle=":", linewidth=1.2)
             late = ts[j] > 0.6 * duration_s(trace)  # the label goes left of the line, inside the panel
-            ax.text(ts[j], 0.96, f"settled t = {ts[j]:.2f} s " if late else f" settled t = {ts[j]:.2f} s",
-                    transform=ax.get_xaxis_transform(), fontsize=8, va="top", ha="right" if late else "left",
-                    color="0.15")
+            ax.text(
+                ts[j],
+                0.96,
+                f"settled t = {ts[j]:.2f} s " if late else f" settled t = {ts[j]:.2f} s",
+                transform=ax.get_xaxis_transform(),
+                fontsize=8,
+                va="top",
+                ha="right" if late else "left",
+                color="0.15",
+            )
         else:
-            ax.text(0.99, 0.96, f"not settled within {band_rad:g} rad", transform=ax.transAxes, fontsize=8,
-                    va="top", ha="right", color=FAULT_COLOR)
+            ax.text(
+                0.99,
+                0.96,
+                f"not settled within {band_rad:g} rad",
+                transform=ax.transAxes,
+                fontsize=8,
+                va="top",
+                ha="right",
+                color=FAULT_COLOR,
+            )
         a = a[np.isfinite(a) & (a > 0.0)]
         if a.size:
             # Zero crossings dip to 1e-12 and below; six decades under the band is as deep as is informative.
@@ -352,8 +384,14 @@ def _fig7_spool_displacements(sheet: _Sheet, trace: Trace, cfg: Config, path: Pa
         if 0.0 < peak < 0.25 * lim:
             # At full scale a valve using a few percent of its travel is a flat line: zoom, and say so.
             ax.set_ylim(-1.15 * peak, 1.15 * peak)
-            ax.set_title(f"peak {100.0 * peak / lim:.2g} % of the ±{lim:g} mm limit", loc="right",
-                         y=1.0, pad=4.0, fontsize=8, color="0.3")
+            ax.set_title(
+                f"peak {100.0 * peak / lim:.2g} % of the ±{lim:g} mm limit",
+                loc="right",
+                y=1.0,
+                pad=4.0,
+                fontsize=8,
+                color="0.3",
+            )
         else:
             ax.set_ylim(-1.15 * lim, 1.15 * lim)
         _panel(ax, letters[0, j], f"spool displacement of link {j + 1}", "xs [mm]")

@@ -117,8 +117,14 @@ def _window_stats(mask: Array, e1: Array, e2: Array, w1: Array, w2: Array) -> di
     """Accuracy over the samples where ``mask`` (N,) holds and the state is valid, for one joint's columns."""
     ok = mask & np.isfinite(e1)
     if not ok.any():
-        return {"samples": 0, "e1_max_abs_rad": None, "e1_rms_rad": None, "e2_max_abs_rad_s": None,
-                "observer_x1_error_max_abs_rad": None, "observer_x2_error_max_abs_rad_s": None}
+        return {
+            "samples": 0,
+            "e1_max_abs_rad": None,
+            "e1_rms_rad": None,
+            "e2_max_abs_rad_s": None,
+            "observer_x1_error_max_abs_rad": None,
+            "observer_x2_error_max_abs_rad_s": None,
+        }
     return {
         "samples": int(ok.sum()),
         "e1_max_abs_rad": _float(np.max(np.abs(e1[ok]))),
@@ -145,22 +151,26 @@ def fault_events(trace: Trace) -> list[dict[str, Any]]:
             code = int(status[a])
             # Negative codes are not faults: a graph bag has no command for that sample (see run_reader).
             if code > ctl.OK:
-                events.append({
-                    "source": "controller",
-                    "status": code,
-                    "text": ctl.STATUS_TEXT.get(code, f"unknown controller status {code}"),
-                    "start_s": float(t[a]),
-                    "end_s": float(t[b]) if b < N else float(t[b - 1] + dt),
-                    "samples": int(b - a),
-                })
+                events.append(
+                    {
+                        "source": "controller",
+                        "status": code,
+                        "text": ctl.STATUS_TEXT.get(code, f"unknown controller status {code}"),
+                        "start_s": float(t[a]),
+                        "end_s": float(t[b]) if b < N else float(t[b - 1] + dt),
+                        "samples": int(b - a),
+                    }
+                )
     for k in np.flatnonzero(np.asarray(trace.plant_status) != plt_.OK):
         code = int(trace.plant_status[k])
-        events.append({
-            "source": "plant",
-            "status": code,
-            "text": PLANT_STATUS_TEXT.get(code, f"unknown plant status {code}"),
-            "time_s": float(t[k]),
-        })
+        events.append(
+            {
+                "source": "plant",
+                "status": code,
+                "text": PLANT_STATUS_TEXT.get(code, f"unknown plant status {code}"),
+                "time_s": float(t[k]),
+            }
+        )
     events.sort(key=lambda e: e.get("start_s", e.get("time_s", 0.0)))
     return events
 

@@ -94,11 +94,17 @@ _hyd_defaults = HydraulicParams()
 COMMON: tuple[ParamSpec, ...] = (
     _positive("rate_hz", 1000.0, "control rate of every node [Hz]"),
     ParamSpec(
-        "mode", STRING, "realtime", "clock mode of the graph: own deadlines, or lockstep on the plant's /clock",
+        "mode",
+        STRING,
+        "realtime",
+        "clock mode of the graph: own deadlines, or lockstep on the plant's /clock",
         choices=("realtime", "lockstep"),
     ),
     ParamSpec(
-        "executor", STRING, "events", "rclpy executor of each node (see README, executor choice)",
+        "executor",
+        STRING,
+        "events",
+        "rclpy executor of each node (see README, executor choice)",
         choices=("events", "single_threaded"),
     ),
     ParamSpec("autostart", BOOL, True, "configure and activate on start; the launcher sets false and drives it"),
@@ -174,8 +180,12 @@ CONTROLLER: tuple[ParamSpec, ...] = (
     _positive("min_jacobian", 1.0e-3, "smallest |J_ii| [m/rad] before the controller refuses the posture"),
     _positive("min_input_gain", 1.0, "smallest valve input gain b [N/(s m)] before the controller refuses the state"),
     ParamSpec(
-        "watchdog_periods", INTEGER, 5, "realtime: sensor data older than this many periods give the safe output",
-        lo=1, hi=1000,
+        "watchdog_periods",
+        INTEGER,
+        5,
+        "realtime: sensor data older than this many periods give the safe output",
+        lo=1,
+        hi=1000,
     ),
 )
 

@@ -24,6 +24,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
@@ -75,7 +76,6 @@ GLOBAL_TOPICS = ("/clock", "/diagnostics")
 def _relative(topic: str) -> str:
     """Graph topics are relative, so ``__ns`` moves a whole arm's graph; /clock and /diagnostics stay global."""
     return topic if topic in GLOBAL_TOPICS else topic.lstrip("/")
-
 
 
 class GraphNode(LifecycleNode):
@@ -155,6 +155,12 @@ class GraphNode(LifecycleNode):
         return []
 
     # -- helpers -----------------------------------------------------------
+    def _x0(self) -> np.ndarray:
+        """A plausible plant state for warming up kernels: at rest at the neutral posture."""
+        n = self.model.n
+        P = np.full(n, 0.5 * (self.model.hp.Ps + self.model.hp.Pr))
+        return np.concatenate([self.model.neutral_positions, np.zeros(n), P, P, np.zeros(n)])
+
     def publisher(self, msg_type: type, topic: str, qos: QoSProfile = SENSOR_OFFER):  # type: ignore[no-untyped-def]
         pub = self.create_publisher(msg_type, _relative(topic), qos)
         self._resources.append(pub)

@@ -28,6 +28,7 @@ from hydraulic_ftc.topics import (
     REFERENCE,
     VALVE_COMMAND,
 )
+from hydraulic_ftc.warmup import warm_up
 
 
 class FtcController(GraphNode):
@@ -49,6 +50,7 @@ class FtcController(GraphNode):
         self.watchdog_ns = self.values["watchdog_periods"] * self.model.period_ns
 
     def configure(self) -> None:
+        warm_up(self.model, self._x0())  # compile or load the kernels now, not at the first sample
         qos = latest_sample_qos(self.lockstep)
         self.pub_u = self.publisher(JointState, VALVE_COMMAND.name, COMMAND_QOS)
         self.pub_state = self.publisher(JointState, CONTROLLER_STATE.name)

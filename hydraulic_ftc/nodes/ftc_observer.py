@@ -19,6 +19,7 @@ from hydraulic_ftc.nodes.messages import MalformedMessageError
 from hydraulic_ftc.observer import observer_update
 from hydraulic_ftc.params import OBSERVER
 from hydraulic_ftc.topics import CHAMBER_PRESSURES, JOINT_STATES, OBSERVER_STATES
+from hydraulic_ftc.warmup import warm_up
 
 
 class FtcObserver(GraphNode):
@@ -34,6 +35,7 @@ class FtcObserver(GraphNode):
         self.stale_after_ns = 5 * self.model.period_ns
 
     def configure(self) -> None:
+        warm_up(self.model, self._x0())  # compile or load the kernels now, not at the first sample
         qos = latest_sample_qos(self.lockstep)
         self.pub = self.publisher(JointState, OBSERVER_STATES.name)
         self.subscription(JointState, JOINT_STATES.name, self.on_joint_states, qos)

@@ -21,6 +21,7 @@ from hydraulic_ftc.nodes.codec import JointStateCodec
 from hydraulic_ftc.nodes.messages import MalformedMessageError, to_stamp
 from hydraulic_ftc.params import PLANT
 from hydraulic_ftc.topics import CHAMBER_PRESSURES, GROUND_TRUTH, JOINT_STATES, SPOOL_POSITION, VALVE_COMMAND
+from hydraulic_ftc.warmup import warm_up
 
 PLANT_STATUS = {plant.STROKE_EXCEEDED: "a cylinder left its stroke", plant.NON_FINITE: "the state is no longer finite"}
 
@@ -40,6 +41,7 @@ class PlantSimulator(GraphNode):
         self.command_timeout_ns = round(self.values["command_timeout"] * 1e9)
 
     def configure(self) -> None:
+        warm_up(self.model, self.plant_cfg.x0)
         self.pub_q = self.publisher(JointState, JOINT_STATES.name)
         self.pub_p = self.publisher(JointState, CHAMBER_PRESSURES.name)
         self.pub_truth = self.publisher(JointState, GROUND_TRUTH.name)

@@ -29,6 +29,7 @@ class TrajectoryGenerator(GraphNode):
         self.codec = JointStateCodec(REFERENCE.channels(self.joint_names))
 
     def configure(self) -> None:
+        self.trajectory.sample(0.0)  # compile or load the kernels now, not at the first sample
         self.pub = self.publisher(JointState, REFERENCE.name)
         if self.lockstep:
             self.subscription(Clock, "/clock", self.on_clock, COMMAND_QOS, raw=False)
