@@ -28,6 +28,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/offline_sim.py
+	$(BIN)/python benchmarks/kernel_calls.py
+	$(BIN)/python benchmarks/graph_timing.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

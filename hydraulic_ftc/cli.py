@@ -326,6 +326,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: 100 + pid %% 100)"
     )
     launch.set_defaults(func=cmd_launch)
+
+    from hydraulic_ftc.tools import BAG_COMMANDS
+
+    if BAG_COMMANDS:
+        import importlib
+
+        bag = sub.add_parser(
+            "bag",
+            help="inspect, plot, export, replay, evaluate and recover bags",
+            description="Tools for rosbag2 bags (MCAP) written by simulate, launch or bag_recorder.",
+        )
+        bag_sub = bag.add_subparsers(dest="bag_command", required=True, metavar="BAG_COMMAND")
+        for name in BAG_COMMANDS:
+            importlib.import_module(f"hydraulic_ftc.tools.{name}").register(bag_sub)
     return parser
 
 

@@ -94,9 +94,9 @@ class JointStateCodec:
 
     def decode(self, data: bytes) -> tuple[int, tuple[Array, ...]]:
         """``(stamp [ns], arrays)`` of a serialized message; MalformedMessageError if it is not ours."""
-        # Fast CDR pads the end to a multiple of 8 and leaves alignment bytes unset, so only
+        # Fast CDR adds up to 8 bytes at the end and leaves alignment bytes unset, so only
         # the meaningful constant bytes are compared and a short tail is allowed.
-        if not self.size <= len(data) < self.size + 8 or any(
+        if not self.size <= len(data) <= self.size + 8 or any(
             data[a:b] != c for (a, b), c in zip(self.constant, self._constant_bytes, strict=True)
         ):
             self._explain(data)
