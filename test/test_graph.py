@@ -91,15 +91,22 @@ def test_lockstep_records_every_sample_and_converges(lockstep_and_offline: tuple
 
 
 def test_realtime_graph_runs_every_topic_at_its_rate_and_closes_the_loop(tmp_path: Path) -> None:
+    # 250 Hz: the rate this 2-core machine holds with the recorder running (benchmarks/graph_timing.py
+    # measures 1 kHz, which it does not hold); the test asserts the rate, not a lower bar.
+    rate, duration = 250.0, 4.0
+    doc = yaml.safe_load(CONFIG.read_text())
+    doc["/**"]["ros__parameters"]["rate_hz"] = rate
+    config = tmp_path / "rt.yaml"
+    config.write_text(yaml.safe_dump(doc))
     domain = next(_DOMAINS)
     run = _cli(
         "launch",
         "--config",
-        str(CONFIG),
+        str(config),
         "--mode",
         "realtime",
         "--duration",
-        "4",
+        str(duration),
         "--output",
         str(tmp_path / "rt"),
         "--domain-id",
@@ -109,15 +116,17 @@ def test_realtime_graph_runs_every_topic_at_its_rate_and_closes_the_loop(tmp_pat
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads((tmp_path / "rt" / "summary.json").read_text())
     nodes = summary["graph"]["nodes"]
-    # A loaded 2-core CI machine does not hold 1 kHz exactly (see benchmarks/); every stream must still flow.
     for name in ("plant_simulator", "trajectory_generator", "ftc_observer", "ftc_controller"):
-        assert nodes[name]["rate_hz"] > 300.0, (name, nodes[name])
+        assert nodes[name]["rate_hz"] > 0.95 * rate, (name, nodes[name])
     for topic in RUN_TOPICS:
-        assert summary["messages"][topic.name] > 1000, topic.name
-    # The loop is closed: commands answer sensor samples, by stamp.
+        assert summary["messages"][topic.name] > 0.9 * rate * duration, topic.name
+    assert all(m["lost"] == 0 for m in summary["graph"]["messages"].values()), summary["graph"]["messages"]
+    # The loop is closed: commands answer sensor samples, by stamp, and the arm follows the reference.
     _, trace = read_run_dir(tmp_path / "rt")
     answered = np.isfinite(trace.ctrl[:, 0, 0])
-    assert answered.mean() > 0.5, answered.mean()
+    assert answered.mean() > 0.9, answered.mean()
+    e1 = np.abs(trace.state[:, 0:2] - trace.refs[:, 0])
+    assert np.nanmax(e1[-50:]) < 0.5 * np.nanmax(e1[:50]), "the tracking error shrinks"
 
 
 def test_driver_swap_runs_observer_controller_and_trajectory_unchanged(tmp_path: Path) -> None:
