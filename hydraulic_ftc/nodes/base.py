@@ -102,6 +102,7 @@ class GraphNode(LifecycleNode):
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=self.steady)
         self._resources: list[object] = []
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
     # -- lifecycle ---------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -180,6 +181,10 @@ class GraphNode(LifecycleNode):
         self.dropped[topic] += 1
         if self.dropped[topic] in (1, 10, 100, 1000):
             self.get_logger().warning(f"dropped message on {topic} ({self.dropped[topic]} so far): {reason}")
+
+    def wall_ns(self, monotonic_ns: int) -> int:
+        """ROS time [ns] of a ``time.monotonic_ns()`` instant, e.g. a loop deadline (realtime only)."""
+        return monotonic_ns + self._wall_offset_ns
 
     def ros_now_ns(self) -> int:
         """ROS time [ns]; without sim time that is the system clock, read without rclpy's overhead."""

@@ -58,6 +58,7 @@ class PlantSimulator(GraphNode):
         self.fault = plant.OK
         self.fault_time = float("nan")
         self.finished = False
+        self.last_deadline_ns: int | None = None
 
     def activated(self) -> None:
         if self.lockstep:
@@ -124,13 +125,25 @@ class PlantSimulator(GraphNode):
         self.timing.stop(start, time.monotonic_ns())
 
     def tick(self, deadline_ns: int) -> None:
-        self.publish_sample(self.ros_now_ns())
+        """Catch the plant up to this deadline, then sample it.
+
+        A simulated plant must keep pace with the wall clock as a real one does: after
+        skipped deadlines it integrates every period that passed (command held), so that
+        its time and its stamps (the deadline on the ROS clock) stay consistent, and the
+        observer, which integrates over stamp differences, sees the plant it models.
+        """
+        period = self.model.period_ns
+        periods = 0 if self.last_deadline_ns is None else (deadline_ns - self.last_deadline_ns) // period
+        self.last_deadline_ns = deadline_ns
         age = None if self.u_arrival_ns is None else time.monotonic_ns() - self.u_arrival_ns
         stale = age is None or age > self.command_timeout_ns
         if stale and not self.valve_closed_by_timeout and self.u_arrival_ns is not None:
             self.get_logger().warning("no valve command for the command timeout: closing the valve")
         self.valve_closed_by_timeout = stale and self.u_arrival_ns is not None
-        self.step(np.zeros(self.model.n) if stale else self.u)
+        u = np.zeros(self.model.n) if stale else self.u
+        for _ in range(periods):
+            self.step(u)
+        self.publish_sample(self.wall_ns(deadline_ns))
 
     def statuses(self) -> list[DiagnosticStatus]:
         values = [

@@ -50,10 +50,10 @@ class TrajectoryGenerator(GraphNode):
             self.timing.stop(start, time.monotonic_ns())
 
     def tick(self, deadline_ns: int) -> None:
-        now = self.ros_now_ns()
+        # Trajectory time and stamp both come from the deadline, like the plant's samples.
         if self.t0_ns is None:
-            self.t0_ns = now
-        self.publish(now, now - self.t0_ns)
+            self.t0_ns = deadline_ns
+        self.publish(self.wall_ns(deadline_ns), deadline_ns - self.t0_ns)
 
 
 def main(args: list[str] | None = None) -> int:
