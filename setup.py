@@ -39,6 +39,7 @@ setup(
             "ftc_observer = hydraulic_ftc.nodes.ftc_observer:main",
             "ftc_controller = hydraulic_ftc.nodes.ftc_controller:main",
             "trajectory_generator = hydraulic_ftc.nodes.trajectory_generator:main",
+            "bag_recorder = hydraulic_ftc.nodes.bag_recorder:main",
         ],
     },
 )

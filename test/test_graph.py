@@ -80,8 +80,8 @@ def test_lockstep_bag_equals_the_offline_simulation(lockstep_and_offline: tuple[
 def test_lockstep_records_every_sample_and_converges(lockstep_and_offline: tuple[Path, Path]) -> None:
     graph, _ = lockstep_and_offline
     summary = json.loads((graph / "summary.json").read_text())
-    for topic in RUN_TOPICS:
-        assert summary["messages"][topic.name] == 5000, topic.name
+    for topic in RUN_TOPICS:  # a sample re-sent by the plant's safety net would be counted twice
+        assert summary["messages"][topic.name] >= 5000, topic.name
     assert all(m["lost"] == 0 for m in summary["graph"]["messages"].values()), summary["graph"]["messages"]
     _, trace = read_run_dir(graph)
     e1 = np.abs(trace.ctrl[:, 2])
@@ -276,12 +276,9 @@ def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Pat
     )
     try:
         assert _wait_for_message(domain, "/observer/joint_states", 90.0), "the graph did not come up"
-        victim = next(
-            p
-            for p in subprocess.run(
-                ["pgrep", "-f", str(BIN / "ftc_observer")], capture_output=True, text=True
-            ).stdout.split()
-        )
+        # this launcher's observer, not any other on the machine
+        found = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "ftc_observer"], capture_output=True, text=True)
+        victim = found.stdout.split()[0]
         os.kill(int(victim), signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=60)
     finally:

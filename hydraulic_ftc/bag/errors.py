@@ -60,3 +60,27 @@ class ChannelError(RunBagError):
             f"{topic}: names {names} {' and '.join(problems)} (joint names or channel labels do not match the "
             "configuration)"
         )
+
+
+class RecoverError(BagError):
+    """A bag directory cannot be recovered (``hydraulic-ftc bag recover``): the message says why."""
+
+
+class NoMcapFileError(RecoverError, FileNotFoundError):
+    """The path is not a directory, or holds no MCAP file (or several, where one is expected)."""
+
+    def __init__(self, path: object, why: str) -> None:
+        self.path = path
+        super().__init__(f"'{path}' cannot be recovered: {why}")
+
+
+class NotMcapError(RecoverError):
+    """The bag's file does not start as an MCAP file of profile ros2 (magic and header record)."""
+
+    def __init__(self, path: object, why: str) -> None:
+        self.path = path
+        super().__init__(f"'{path}' is not an MCAP file: {why}")
+
+
+class UnrecoverableError(RecoverError):
+    """The MCAP file starts well but no record after its header is intact: there is nothing to recover."""

@@ -59,6 +59,8 @@ class PlantSimulator(GraphNode):
         self.fault_time = float("nan")
         self.finished = False
         self.last_deadline_ns: int | None = None
+        self.resent = 0
+        self._sample_sent_ns = 0
 
     def activated(self) -> None:
         if self.lockstep:
@@ -71,6 +73,23 @@ class PlantSimulator(GraphNode):
         if subscribed and self.sub_command.get_publisher_count() > 0:
             self.destroy_timer(self._start_timer)
             self.publish_sample(0)
+            self._sample_sent_ns = time.monotonic_ns()
+            self._resend_timer = self.create_timer(0.25, self._resend_if_unanswered, clock=self.steady)
+
+    def _resend_if_unanswered(self) -> None:
+        """Lockstep safety net: re-send a sample that got no command within a second.
+
+        Seeing one subscriber per topic does not prove that every other node has matched
+        every publisher yet; a sample lost to that race would stall the graph for good.
+        Receivers ignore a stamp they have already handled, so a re-sent sample is harmless.
+        """
+        if self.finished or self.fault != plant.OK:
+            return
+        if time.monotonic_ns() - self._sample_sent_ns > 1_000_000_000:
+            self.resent += 1
+            self.get_logger().warning(f"no command for sample {self.k} within 1 s: sending it again")
+            self.publish_sample(self.k * self.model.period_ns)
+            self._sample_sent_ns = time.monotonic_ns()
 
     # -- the plant --------------------------------------------------------
     def publish_sample(self, ns: int) -> None:
@@ -122,7 +141,8 @@ class PlantSimulator(GraphNode):
         self.timing.start(start)
         self.step(u)
         self.publish_sample(self.k * self.model.period_ns)
-        self.timing.stop(start, time.monotonic_ns())
+        self._sample_sent_ns = time.monotonic_ns()
+        self.timing.stop(start, self._sample_sent_ns)
 
     def tick(self, deadline_ns: int) -> None:
         """Catch the plant up to this deadline, then sample it.
@@ -148,6 +168,7 @@ class PlantSimulator(GraphNode):
     def statuses(self) -> list[DiagnosticStatus]:
         values = [
             KeyValue(key="sample", value=str(self.k)),
+            KeyValue(key="resent_samples", value=str(self.resent)),
             KeyValue(key="sim_time_s", value=f"{self.k * self.model.dt:.6f}"),
         ]
         if self.fault != plant.OK:
