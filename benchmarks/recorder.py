@@ -5,9 +5,11 @@ topics, publish pre-serialized ``sensor_msgs/JointState`` messages (two joints,
 position, velocity and effort: the size of the graph's ground truth) with the
 graph's sensor QoS (reliable, volatile, keep last 1000), paced by absolute
 monotonic deadlines every millisecond. The recorder runs in its own process:
-the ``bag_recorder`` node (``.venv/bin/bag_recorder``, what the launcher uses)
-when it is installed, else :class:`hydraulic_ftc.bag.recorder.BagRecorder` on a
-node spun by rclpy's ``EventsExecutor``; the results say which.
+the ``bag_recorder`` node (``hydraulic_ftc.nodes.bag_recorder``, what the
+launcher uses: its entry point ``.venv/bin/bag_recorder``, or ``python -m`` of
+the module while the entry point is not installed), else (``--recorder class``,
+or no such module) :class:`hydraulic_ftc.bag.recorder.BagRecorder` on a node
+spun by rclpy's ``EventsExecutor``; the results say which.
 
 For each total rate (increasing) it runs DURATION seconds and reports:
 
@@ -17,7 +19,12 @@ For each total rate (increasing) it runs DURATION seconds and reports:
   of the rate asked: an overloaded machine would otherwise "hold" a lower rate);
 - the recorder's CPU: % of one core over the steady part of the run (sampled
   from /proc every 0.5 s) and us per message; the publishers' and the machine's CPU;
-- MB/s: message payload recorded, and the .mcap file's growth.
+- MB/s: message payload recorded, and the .mcap file's growth;
+- the load of other processes: the machine may be shared, so before each rate
+  the benchmark waits (up to 15 s) for other processes to use < 0.3 cores, and
+  reports what else ran during the rate; a rate that lost messages while other
+  processes used more than that is run once more (``--retries``), and counts as
+  held if an attempt held.
 
 It stops at the first rate with a loss. The highest total rate held with zero loss
 is the result, against the goal of 5 000 messages/s. Results go to
@@ -48,7 +55,7 @@ BIN = Path(sys.executable).parent
 RESULTS = ROOT / "benchmarks" / "results" / "recorder.json"
 TICKS = os.sysconf("SC_CLK_TCK")
 GOAL = 5000
-DEFAULT_RATES = (2000, 5000, 8000, 12000, 16000, 24000, 32000)
+DEFAULT_RATES = (2000, 5000, 8000, 12000, 16000, 24000, 32000, 40000)
 TICK_S = 1e-3  # publisher pacing period [s]
 STEADY_MARGIN_S = 2.0  # CPU rates leave out this much at both ends of the run [s]
 
@@ -249,8 +256,38 @@ def _bag_counts(out: Path) -> tuple[dict[str, int], int]:
     return counts, size
 
 
+def _node_command() -> list[str]:
+    """The bag_recorder node: its entry point, or the same module run by this Python if not installed yet."""
+    entry = BIN / "bag_recorder"
+    return [str(entry)] if entry.exists() else [sys.executable, "-m", "hydraulic_ftc.nodes.bag_recorder"]
+
+
+def _node_available() -> bool:
+    import importlib.util
+
+    return (BIN / "bag_recorder").exists() or importlib.util.find_spec("hydraulic_ftc.nodes.bag_recorder") is not None
+
+
+def _background_load(seconds: float = 1.0) -> float:
+    """Busy cores of the machine over ``seconds`` [cores]."""
+    b0, _ = _machine_busy()
+    time.sleep(seconds)
+    b1, _ = _machine_busy()
+    return (b1 - b0) / seconds
+
+
+def wait_quiet(limit_cores: float, timeout_s: float) -> float:
+    """Wait (up to ``timeout_s``) until other processes use less than ``limit_cores``; returns the last load."""
+    deadline = time.monotonic() + timeout_s
+    load = _background_load()
+    while load > limit_cores and time.monotonic() < deadline:
+        load = _background_load()
+    return load
+
+
 def run_step(total_rate: int, args: argparse.Namespace, node_recorder: bool, tmp: Path) -> dict[str, Any]:
     """One rate: start the recorder and the publishers, run, stop, count."""
+    background = wait_quiet(args.quiet_cores, args.quiet_wait)
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
     topics = [[f"/bench/p{p}/t{t}" for t in range(args.topics_per_process)] for p in range(args.processes)]
@@ -258,7 +295,7 @@ def run_step(total_rate: int, args: argparse.Namespace, node_recorder: bool, tmp
     rate_per_topic = total_rate / len(every)
     out = tmp / f"rate{total_rate}"
     if node_recorder:
-        cmd = [str(BIN / "bag_recorder"), "--ros-args", "-p", f"output:={out}", "-p", f"topics:=[{','.join(every)}]"]
+        cmd = [*_node_command(), "--ros-args", "-p", f"output:={out / 'bag'}", "-p", f"topics:=[{','.join(every)}]"]
     else:
         cmd = [sys.executable, __file__, "--role", "recorder", "--output", str(out), "--topic-list", ",".join(every)]
     procs: dict[str, subprocess.Popen[str]] = {}
@@ -326,6 +363,8 @@ def run_step(total_rate: int, args: argparse.Namespace, node_recorder: bool, tmp
     offered = sum(sent.values()) / max(r["elapsed_s"] for r in reports.values())
     steady = (go + STEADY_MARGIN_S, go + args.duration - STEADY_MARGIN_S)
     recorder_cpu = sampler.rate("recorder", *steady)
+    ours = [sampler.rate(n, *steady) for n in procs]
+    machine = sampler.rate("machine", *steady)
     publisher_cpu = sum(r["cpu_s"] for r in reports.values()) / args.duration
     payload = next(iter(reports.values()))["payload_bytes"]
     step = {
@@ -342,7 +381,12 @@ def run_step(total_rate: int, args: argparse.Namespace, node_recorder: bool, tmp
         "recorder_cpu_percent_of_core": None if recorder_cpu is None else 100 * recorder_cpu,
         "recorder_cpu_us_per_msg": None if recorder_cpu is None else 1e6 * recorder_cpu / total_rate,
         "publishers_cpu_percent_of_core": 100 * publisher_cpu,
-        "machine_busy_cores": sampler.rate("machine", *steady),
+        "machine_busy_cores": machine,
+        # Whatever else ran meanwhile (the machine is shared): it takes CPU the recorder could have had.
+        "other_processes_busy_cores": None
+        if machine is None or None in ours
+        else max(0.0, machine - sum(x for x in ours if x is not None)),
+        "background_busy_cores_before": background,
         "payload_bytes_per_msg": payload,
         "payload_MB_per_s": payload * sum(recorded.get(t, 0) for t in sent) / args.duration / 1e6,
         "bag_MB_per_s": bag_bytes / args.duration / 1e6,
@@ -351,6 +395,20 @@ def run_step(total_rate: int, args: argparse.Namespace, node_recorder: bool, tmp
     step["held"] = step["lost"] == 0 and offered >= 0.98 * total_rate
     shutil.rmtree(out, ignore_errors=True)  # 30 s at 30 kmsg/s is ~150 MB: keep only the figures
     return step
+
+
+def _print_step(step: dict[str, Any]) -> None:
+    def r(value: float | None, digits: int) -> float | None:
+        return None if value is None else round(value, digits)
+
+    print(
+        f"{step['rate_asked_msgs_per_s']:6d} msg/s asked, {step['rate_offered_msgs_per_s']:8.0f} offered: "
+        f"lost {step['lost']:6d}, recorder {r(step['recorder_cpu_percent_of_core'], 1)} % of a core "
+        f"({r(step['recorder_cpu_us_per_msg'], 1)} us/msg), machine {r(step['machine_busy_cores'], 2)} cores busy "
+        f"({r(step['other_processes_busy_cores'], 2)} others), {step['payload_MB_per_s']:.2f} MB/s payload "
+        f"-> {'held' if step['held'] else 'NOT held'}",
+        flush=True,
+    )
 
 
 def main() -> int:
@@ -364,12 +422,25 @@ def main() -> int:
     parser.add_argument("--processes", type=int, default=4, help="publisher processes (default 4)")
     parser.add_argument("--topics-per-process", type=int, default=2, help="topics per publisher process (default 2)")
     parser.add_argument("--domain-id", type=int, default=100, help="ROS_DOMAIN_ID (default 100)")
+    parser.add_argument(
+        "--quiet-cores",
+        type=float,
+        default=0.3,
+        help="before each rate, wait until other processes use fewer cores than this (default 0.3)",
+    )
+    parser.add_argument("--quiet-wait", type=float, default=15.0, help="... for at most this many seconds (default 15)")
+    parser.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="run a rate again (this many times) when it lost messages while other processes used > --quiet-cores",
+    )
     parser.add_argument("--all-rates", action="store_true", help="go on after the first rate with a loss")
     parser.add_argument(
         "--recorder",
         choices=("auto", "node", "class"),
         default="auto",
-        help="auto: the bag_recorder node if installed, else BagRecorder in a process",
+        help="auto: the bag_recorder node if it exists, else BagRecorder in a process (class)",
     )
     parser.add_argument("--results", type=Path, default=RESULTS, help="where to write the JSON results")
     args = parser.parse_args()
@@ -378,34 +449,32 @@ def main() -> int:
     if args.role == "recorder":
         return recorder_main(args.output, args.topic_list.split(","))
 
-    node_recorder = (BIN / "bag_recorder").exists() if args.recorder == "auto" else args.recorder == "node"
+    node_recorder = _node_available() if args.recorder == "auto" else args.recorder == "node"
     what = (
-        "bag_recorder node process (.venv/bin/bag_recorder)"
+        f"bag_recorder node process ({' '.join(_node_command())}; what the launcher runs)"
         if node_recorder
-        else "hydraulic_ftc.bag.recorder.BagRecorder in its own process, rclpy EventsExecutor (bag_recorder node"
-        " not installed when run)"
+        else "hydraulic_ftc.bag.recorder.BagRecorder in its own process, rclpy EventsExecutor"
     )
     print(f"recorder: {what}; {args.processes} publisher processes x {args.topics_per_process} topics", flush=True)
     steps = []
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="bench_recorder_") as tmp:
         for rate in sorted(args.rates):
-            step = run_step(rate, args, node_recorder, Path(tmp))
-            steps.append(step)
-            cpu = step["recorder_cpu_percent_of_core"]
-            print(
-                f"{rate:6d} msg/s asked, {step['rate_offered_msgs_per_s']:8.0f} offered: lost {step['lost']:6d}, "
-                f"recorder {cpu if cpu is None else round(cpu, 1)} % of a core "
-                f"({step['recorder_cpu_us_per_msg'] and round(step['recorder_cpu_us_per_msg'], 1)} us/msg), "
-                f"machine {step['machine_busy_cores'] and round(step['machine_busy_cores'], 2)} cores busy, "
-                f"{step['payload_MB_per_s']:.2f} MB/s payload -> {'held' if step['held'] else 'NOT held'}",
-                flush=True,
-            )
+            for attempt in range(1, args.retries + 2):
+                step = run_step(rate, args, node_recorder, Path(tmp))
+                step["attempt"] = attempt
+                steps.append(step)
+                _print_step(step)
+                others = step["other_processes_busy_cores"] or 0.0
+                if step["held"] or others <= args.quiet_cores or attempt > args.retries:
+                    break
+                # Lost while something else took the CPU: that measures the other load, not the recorder.
+                print(f"        other processes used {others:.2f} cores meanwhile: this rate once more", flush=True)
             if not step["held"] and not args.all_rates:
                 break
     held = [s["rate_asked_msgs_per_s"] for s in steps if s["held"]]
     best = max(held) if held else 0
-    best_step = next((s for s in steps if s["rate_asked_msgs_per_s"] == best), None)
+    best_step = next((s for s in steps if s["rate_asked_msgs_per_s"] == best and s["held"]), None)
     result = {
         "what": "highest total JointState rate the recorder holds for the whole run with zero loss",
         "recorder": what,
@@ -433,6 +502,8 @@ def main() -> int:
         "goal_msgs_per_s": GOAL,
         "goal_met": best >= GOAL,
         "stopped_at_first_loss": not args.all_rates,
+        "retries_under_other_load": args.retries,
+        "quiet_cores": args.quiet_cores,
         "steps": steps,
         "total_wall_s": time.monotonic() - started,
     }

@@ -6,4 +6,4 @@ User errors raise a HydraulicFtcError subclass: the CLI prints ``ERROR: ...``
 and exits non-zero with no traceback.
 """
 
-BAG_COMMANDS: tuple[str, ...] = ("bag_info", "bag_plot", "bag_export", "bag_evaluate", "bag_recover")
+BAG_COMMANDS: tuple[str, ...] = ("bag_info", "bag_plot", "bag_export", "bag_evaluate", "bag_replay", "bag_recover")
