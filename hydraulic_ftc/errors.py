@@ -24,13 +24,5 @@ class ConfigError(HydraulicFtcError, ValueError):
     """A parameter file cannot be read or is not in ROS 2 params-file format."""
 
 
-class SingularInputError(HydraulicFtcError, ArithmeticError):
-    """The controller's input gain is singular: the valve cannot move a joint."""
-
-
-class StrokeError(HydraulicFtcError, ArithmeticError):
-    """A cylinder left its stroke: a chamber volume is no longer positive."""
-
-
 class InfeasibleError(HydraulicFtcError):
     """A reference asks for pressures, stroke or postures the arm cannot provide."""

@@ -232,7 +232,7 @@ class GraphLauncher:
             missing += [f"{topic}: subscriber {s}" for s in subs if s not in subs_seen]
         return missing
 
-    def _transition(self, node, clients, name: str, transition_id: int, label: str) -> None:  # type: ignore[no-untyped-def]
+    def _transition(self, clients, name: str, transition_id: int, label: str) -> None:  # type: ignore[no-untyped-def]
         from lifecycle_msgs.srv import ChangeState
 
         client = clients[name]
@@ -279,7 +279,7 @@ class GraphLauncher:
             managed = [r for r in NODES if self.managed(r)]
             clients = {r: node.create_client(ChangeState, f"/{self.ros_name(r)}/change_state") for r in managed}
             for role in managed:
-                self._transition(node, clients, role, Transition.TRANSITION_CONFIGURE, "configure")
+                self._transition(clients, role, Transition.TRANSITION_CONFIGURE, "configure")
             self._wait(
                 "every publisher and subscriber of the loop",
                 lambda: not self._edges_discovered(node),
@@ -292,12 +292,12 @@ class GraphLauncher:
                 30.0,
             )
             for role in managed:  # the plant last: its activation starts the loop
-                self._transition(node, clients, role, Transition.TRANSITION_ACTIVATE, "activate")
+                self._transition(clients, role, Transition.TRANSITION_ACTIVATE, "activate")
             run_start = time.monotonic()
             self._run_for(recorder)
             self.run_s = time.monotonic() - run_start
             for role in managed[::-1]:
-                self._transition(node, clients, role, Transition.TRANSITION_DEACTIVATE, "deactivate")
+                self._transition(clients, role, Transition.TRANSITION_DEACTIVATE, "deactivate")
             self._settle_diagnostics([self.ros_name(r) for r in managed])
         except LaunchError:
             dead = self.dead()

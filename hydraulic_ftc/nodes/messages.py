@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -63,7 +62,3 @@ def read_joint_state(msg: JointState, names: Sequence[str], *fields: str) -> tup
             raise MalformedMessageError(f"{field} holds non-finite values {list(values)}")
         out.append(arr)
     return tuple(out)
-
-
-def finite(values: Array) -> bool:
-    return all(math.isfinite(v) for v in values)
