@@ -53,6 +53,11 @@ Limits worth knowing:
 * Matching is seen from the publisher's side. A reliable subscription then gets
   everything; a best-effort one (the graph's nodes in realtime mode) may still
   drop the first messages, until DDS discovery has matched on its side too.
+* At the end the replay waits (at most ``ack_timeout_s``) until every reliable
+  reader has acknowledged every message, as ``ros2 bag play
+  --wait-for-all-acked`` does: destroying a writer discards what a late or busy
+  reader has not yet received. With Fast DDS this adds about 3 s (its
+  heartbeat period) whenever a reliable reader is connected.
 * ``loop`` jumps ``/clock`` back at each pass, as ``ros2 bag play --loop`` does;
   step mode cannot loop (the stamps repeat, and a node ignores samples older
   than its last).
@@ -266,6 +271,7 @@ class ReplayResult:
     late_max_s: float = math.nan
     clock: str = "none"  # "recorded", "synthesized" or "none"
     interrupted: bool = False  # a loop ended by Ctrl-C (KeyboardInterrupt)
+    unacked: list[str] = field(default_factory=list)  # reliable topics not acknowledged by every reader in time
 
 
 @dataclass(frozen=True)
@@ -327,6 +333,8 @@ class BagReplay:
         publication: an int for every topic, or ``{topic: n, "*": n}``.
     wait_timeout_s
         How long to wait for those subscriptions [s].
+    ack_timeout_s
+        At the end, how long to wait for reliable readers to acknowledge every message [s].
     domain_id
         ROS domain to publish in; None: ``ROS_DOMAIN_ID`` of the environment.
     node_name
@@ -354,6 +362,7 @@ class BagReplay:
         step_timeout_s: float = 10.0,
         wait_for: int | Mapping[str, int] | None = None,
         wait_timeout_s: float = 30.0,
+        ack_timeout_s: float = 5.0,
         domain_id: int | None = None,
         node_name: str = "bag_replay",
     ) -> None:
@@ -367,7 +376,7 @@ class BagReplay:
             raise ReplayError(
                 "step mode cannot loop: the stamps would repeat, and nodes ignore samples older than their last"
             )
-        if step_timeout_s <= 0 or wait_timeout_s < 0:
+        if step_timeout_s <= 0 or wait_timeout_s < 0 or ack_timeout_s < 0:
             raise ReplayError("timeouts must be positive")
         self.bag = resolve_bag(bag)
         self.rate = float(rate)
@@ -376,6 +385,7 @@ class BagReplay:
         self.step_topic = None if step_topic is None else _absolute(step_topic)
         self.step_timeout_s = float(step_timeout_s)
         self.wait_timeout_s = float(wait_timeout_s)
+        self.ack_timeout_s = float(ack_timeout_s)
         self.domain_id = domain_id
         self.node_name = node_name
         self._read_metadata(None if topics is None else [_absolute(t) for t in topics], clock)
@@ -505,6 +515,7 @@ class BagReplay:
                 self._run_timed(pubs, result, progress)
             else:
                 self._run_stepped(pubs, executor, result, progress)
+            result.unacked = self._wait_acked(pubs)
             node.destroy_node()
         finally:
             rclpy.try_shutdown(context=context)
@@ -564,6 +575,21 @@ class BagReplay:
                     " ROS_DOMAIN_ID, and are their QoS compatible with the recorded offers?"
                 )
             executor.spin_once(timeout_sec=_POLL_S)
+
+    def _wait_acked(self, pubs: dict[str, Any]) -> list[str]:
+        """Reliable topics whose readers have not acknowledged everything within ``ack_timeout_s``.
+
+        Destroying a reliable writer discards what its readers have not acknowledged yet: a reader that
+        matched late, or a busy one, would lose the tail of the replay (``ros2 bag play --wait-for-all-acked``).
+        """
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + self.ack_timeout_s
+        return [
+            topic
+            for topic, pub in pubs.items()
+            if not pub.wait_for_all_acked(Duration(nanoseconds=max(0, round((deadline - time.monotonic()) * _NS))))
+        ]
 
     def _run_timed(
         self, pubs: dict[str, Any], result: ReplayResult, progress: Callable[[int, int], None] | None

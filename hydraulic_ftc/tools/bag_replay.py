@@ -167,4 +167,9 @@ def cmd_replay(args: argparse.Namespace, console) -> int:  # type: ignore[no-unt
         line += f"; behind schedule p50 {result.late_p50_s * 1e3:.3f} ms, p99 {result.late_p99_s * 1e3:.3f} ms"
         line += f", max {result.late_max_s * 1e3:.3f} ms"
     console.print(line)
+    if result.unacked:
+        console.print(
+            f"[yellow]warning:[/] not every reliable reader acknowledged the last messages within"
+            f" {replay.ack_timeout_s:g} s on {', '.join(result.unacked)}; a slow or stopped node may have missed them"
+        )
     return 0
