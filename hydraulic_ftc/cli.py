@@ -166,6 +166,7 @@ def cmd_launch(args: argparse.Namespace, console) -> int:  # type: ignore[no-unt
         "messages": result.counts,
         "graph": graph_summary(result),
         "failed_node": result.failed,
+        "bag_note": result.bag_note,
     }
     try:
         run_cfg, trace = read_run_dir(out)

@@ -2,9 +2,17 @@
 
 There is no ros2 launch here, so this module does its job: one process per node
 through its entry point, a private DDS domain, lifecycle transitions once every
-expected publisher and subscriber has been discovered, an in-process recorder,
-progress, and a clean SIGINT shutdown. A node that dies is reported with its
-last output, the rest are stopped, and what was recorded is kept.
+expected publisher and subscriber has been discovered, progress, and a clean
+SIGINT shutdown. A node that dies is reported with its last output, the rest are
+stopped, and what was recorded is kept.
+
+Recording is the ``bag_recorder`` node's, in its own process like any other: it
+starts first, the graph is activated only once its counts status on
+``/diagnostics`` shows every publisher matched, and it is stopped last (SIGINT:
+it finalises the bag). The counts of the run are the finalised
+``metadata.yaml``'s; if the recorder died or had to be killed, the bag is
+recovered first (:func:`hydraulic_ftc.bag.recover.recover`) and the counts are
+what was recovered.
 """
 
 from __future__ import annotations
@@ -33,6 +41,10 @@ from hydraulic_ftc.topics import (
 
 NODES = ("ftc_observer", "ftc_controller", "trajectory_generator", "plant_simulator")  # activation order
 LAUNCHER_NODE = "hydraulic_ftc_launcher"
+RECORDER = "bag_recorder"
+RECORDER_STATUS = f"{RECORDER}: counts"  # nodes/bag_recorder.py's STATUS_NAME (not imported: it imports rclpy)
+RECORDER_STATUS_PERIOD_S = 0.1  # how soon the launcher sees a lockstep run complete [s]
+RECORDER_STOP_S = 30.0  # finalising writes the index and metadata.yaml: seconds for a long run [s]
 DIAGNOSTICS = "/diagnostics"
 
 # (topic, publisher, subscribers) the loop needs before the plant may start.
@@ -101,6 +113,7 @@ class LaunchResult:
     failed: str | None  # which node died, if any
     wall_s: float  # the whole launch, start-up and shutdown included
     run_s: float  # from activating the plant to the end of the run
+    bag_note: str = ""  # how the bag was closed when not by a clean finalisation (recovered, ...)
 
 
 class GraphLauncher:
@@ -130,6 +143,7 @@ class GraphLauncher:
         self.lockstep = mode == "lockstep"
         self.samples = round(duration / cfg.model.dt)
         self.procs: dict[str, NodeProcess] = {}
+        self.recorder: NodeProcess | None = None
         self.diagnostics: dict[str, dict[str, str]] = {}
         self._diag_lock = threading.Lock()
 
@@ -158,23 +172,48 @@ class GraphLauncher:
                 cmd += ["-p", f"max_samples:={self.samples}"]
         return cmd
 
-    def start_processes(self) -> None:
+    @property
+    def bag_dir(self) -> Path:
+        return self.out_dir / "bag"
+
+    def recorded_topics(self) -> list[str]:
+        return [t.name for t in RUN_TOPICS] + [DIAGNOSTICS] + (["/clock"] if self.lockstep else [])
+
+    def _recorder_command(self) -> list[str]:
+        return [
+            _executable(RECORDER),
+            "--ros-args",
+            "-p",
+            f"output:={self.bag_dir}",
+            "-p",
+            f"topics:=[{', '.join(self.recorded_topics())}]",
+            "-p",
+            f"status_period:={RECORDER_STATUS_PERIOD_S}",
+        ]
+
+    def _spawn(self, name: str, command: list[str]) -> NodeProcess:
         logs = self.out_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        log_path = logs / f"{name}.log"
+        with log_path.open("wb") as out:
+            proc = subprocess.Popen(
+                command,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=self._env(),
+                start_new_session=True,  # our Ctrl-C is ours; each node gets its SIGINT from us
+            )
+        return NodeProcess(name, proc, log_path)
+
+    def start_recorder(self) -> None:
+        self.recorder = self._spawn(RECORDER, self._recorder_command())
+
+    def start_processes(self) -> None:
         for name in NODES:
-            log_path = logs / f"{name}.log"
-            with log_path.open("wb") as out:
-                proc = subprocess.Popen(
-                    self._command(name),
-                    stdout=out,
-                    stderr=subprocess.STDOUT,
-                    env=self._env(),
-                    start_new_session=True,  # our Ctrl-C is ours; each node gets its SIGINT from us
-                )
-            self.procs[name] = NodeProcess(name, proc, log_path)
+            self.procs[name] = self._spawn(name, self._command(name))
 
     def dead(self) -> NodeProcess | None:
-        for p in self.procs.values():
+        for p in [*self.procs.values(), *([self.recorder] if self.recorder else [])]:
             if p.proc.poll() is not None:
                 return p
         return None
@@ -199,6 +238,40 @@ class GraphLauncher:
                 p.proc.wait()
                 killed.append(p.name)
         return killed
+
+    def stop_recorder(self) -> tuple[dict[str, int], str]:
+        """SIGINT the recorder and wait for the finalised bag; recover it if the recorder failed.
+
+        Returns the per-topic counts of the bag on disk and a note on how it was closed ('' when the
+        recorder finalised it).
+        """
+        from hydraulic_ftc.bag.errors import BagError
+        from hydraulic_ftc.bag.metadata import message_counts
+        from hydraulic_ftc.bag.recover import recover
+
+        rec = self.recorder
+        if rec is None:
+            return {}, "no recorder was started"
+        note = ""
+        if rec.proc.poll() is None:
+            rec.proc.send_signal(signal.SIGINT)
+            try:
+                rec.proc.wait(RECORDER_STOP_S)
+            except subprocess.TimeoutExpired:
+                rec.proc.kill()
+                rec.proc.wait()
+                note = f"the recorder did not finalise the bag within {RECORDER_STOP_S:g} s and was killed"
+        if not note and rec.proc.returncode != 0:
+            note = f"the recorder exited with code {rec.proc.returncode}"
+        if not self.bag_dir.is_dir():
+            return {}, note or "the recorder wrote no bag"
+        try:
+            if note:
+                report = recover(self.bag_dir)
+                note += f"; recovered {report.message_count} messages from {report.chunks} intact chunks"
+            return message_counts(self.bag_dir), note
+        except BagError as exc:
+            return {}, f"{note}; the bag could not be read: {exc}" if note else f"the bag could not be read: {exc}"
 
     # -- the launcher's own node ---------------------------------------------
     def _on_diagnostics(self, msg) -> None:  # type: ignore[no-untyped-def]
@@ -252,23 +325,24 @@ class GraphLauncher:
         from rclpy.experimental import EventsExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from hydraulic_ftc.bag.recorder import BagRecorder
-
         started = time.monotonic()
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node(LAUNCHER_NODE, context=context)
-        executor = EventsExecutor(context=context)  # half the recorder's CPU of the single-threaded one
+        executor = EventsExecutor(context=context)
         executor.add_node(node)
         spinner = threading.Thread(target=self._spin, args=(executor, context), daemon=True)
         node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, 100)
-        topics = [t.name for t in RUN_TOPICS] + [DIAGNOSTICS] + (["/clock"] if self.lockstep else [])
-        recorder = BagRecorder(node, self.out_dir / "bag", topics=topics)
         failed: str | None = None
         counts: dict[str, int] = {}
+        note = ""
         try:
             spinner.start()
-            recorder.start()
+            self.start_recorder()
+            # Nothing may publish before the recorder exists: an unmanaged driver publishes as soon as it starts.
+            self._wait(
+                f"{RECORDER} to start recording", lambda: self._recorder_status().get("recording") == "True", 60.0
+            )
             self.start_processes()
             names = {self.ros_name(r) for r in NODES}
             self._wait(
@@ -285,16 +359,11 @@ class GraphLauncher:
                 lambda: not self._edges_discovered(node),
                 30.0,
             )
-            self._wait(
-                "the recorder to match every publisher",
-                # a replacement (a driver) need not publish the simulation-only topics
-                lambda: all(t in recorder.subscribed() for t in topics if node.count_publishers(t) > 0),
-                30.0,
-            )
+            self._wait(f"{RECORDER} to match every publisher", lambda: not self._unrecorded(node), 30.0)
             for role in managed:  # the plant last: its activation starts the loop
                 self._transition(clients, role, Transition.TRANSITION_ACTIVATE, "activate")
             run_start = time.monotonic()
-            self._run_for(recorder)
+            self._run_for()
             self.run_s = time.monotonic() - run_start
             for role in managed[::-1]:
                 self._transition(clients, role, Transition.TRANSITION_DEACTIVATE, "deactivate")
@@ -307,14 +376,35 @@ class GraphLauncher:
             killed = self.stop_processes()
             if killed:
                 self.log(f"had to SIGKILL: {', '.join(killed)}")
-            counts = recorder.close()
+            counts, note = self.stop_recorder()  # last: it records the nodes' final reports
+            if note:
+                self.log(f"bag: {note}")
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown(context=context)
             self.result = LaunchResult(
-                counts, dict(self.diagnostics), failed, time.monotonic() - started, getattr(self, "run_s", float("nan"))
+                counts,
+                dict(self.diagnostics),
+                failed,
+                time.monotonic() - started,
+                getattr(self, "run_s", float("nan")),
+                note,
             )
         return self.result
+
+    def _recorder_status(self) -> dict[str, str]:
+        with self._diag_lock:
+            return dict(self.diagnostics.get(RECORDER_STATUS, {}))
+
+    def _unrecorded(self, node) -> list[str]:  # type: ignore[no-untyped-def]
+        """Recorded topics with publishers in the graph that the recorder has not matched yet."""
+        status = self._recorder_status()
+        # A replacement (a driver) need not publish the simulation-only topics: only topics with publishers count.
+        return [
+            topic
+            for topic in self.recorded_topics()
+            if int(status.get(f"matched {topic}", 0)) < node.count_publishers(topic)
+        ]
 
     @staticmethod
     def _spin(executor, context) -> None:  # type: ignore[no-untyped-def]
@@ -326,7 +416,7 @@ class GraphLauncher:
                     return
                 raise
 
-    def _run_for(self, recorder) -> None:  # type: ignore[no-untyped-def]
+    def _run_for(self) -> None:
         if not self.lockstep:
             start = time.monotonic()
             while (elapsed := time.monotonic() - start) < self.duration:
@@ -339,8 +429,8 @@ class GraphLauncher:
         last_progress, last_count = time.monotonic(), -1
         while True:
             self._raise_if_dead()
-            counts = recorder.counts()
-            done = min(counts.get(t.name, 0) for t in RUN_TOPICS)
+            status = self._recorder_status()
+            done = min(int(status.get(f"received {t.name}", 0)) for t in RUN_TOPICS)
             if self.progress:
                 self.progress(done * self.cfg.model.dt, self.duration)
             if done >= self.samples:

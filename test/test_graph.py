@@ -257,7 +257,8 @@ def _wait_for_message(domain: int, topic: str, timeout: float) -> bool:
         rclpy.try_shutdown(context=context)
 
 
-def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Path) -> None:
+@pytest.mark.parametrize("victim_name", ["ftc_observer", "bag_recorder"])
+def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Path, victim_name: str) -> None:
     domain = next(_DOMAINS)
     proc = subprocess.Popen(
         [
@@ -280,17 +281,45 @@ def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Pat
     try:
         assert _wait_for_message(domain, "/observer/joint_states", 90.0), "the graph did not come up"
         # this launcher's observer, not any other on the machine
-        found = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "ftc_observer"], capture_output=True, text=True)
+        found = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", victim_name], capture_output=True, text=True)
         victim = found.stdout.split()[0]
+        # Once the recorder has flushed chunks (every 0.5 s), so that its kill leaves something to recover.
+        mcap = tmp_path / "k" / "bag" / "bag_0.mcap"
+        deadline = time.monotonic() + 30.0
+        while mcap.stat().st_size < 100_000:
+            assert time.monotonic() < deadline, "the recorder wrote no chunks"
+            time.sleep(0.05)
         os.kill(int(victim), signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 1, stdout + stderr
-    assert "node 'ftc_observer' exited" in stderr, stderr
-    assert (tmp_path / "k" / "bag" / "metadata.yaml").exists(), "what was recorded must be kept"
+    assert f"node '{victim_name}' exited" in stderr, stderr
+    bag = tmp_path / "k" / "bag"
+    assert (bag / "metadata.yaml").exists(), "what was recorded must be kept"
     assert (tmp_path / "k" / "logs" / "plant_simulator.log").exists()
+    summary = json.loads((tmp_path / "k" / "summary.json").read_text())
+    counts = _counts_read_by_mcap(bag / "bag_0.mcap")
+    assert counts == {t: n for t, n in summary["messages"].items() if n}, "the summary counts what is in the bag"
+    assert counts["/joint_states"] > 100, counts
+    if victim_name == "bag_recorder":
+        assert (bag / "bag_0.mcap.orig").exists(), "the killed recorder's bag was recovered"
+        assert "recovered" in summary["bag_note"], summary["bag_note"]
+        assert "recovered" in stdout, stdout
+    else:
+        assert summary["bag_note"] == "", "the recorder finalised the bag itself"
+
+
+def _counts_read_by_mcap(path: Path) -> dict[str, int]:
+    """Messages per topic, every chunk CRC-checked, read with the mcap library (not our reader)."""
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    with path.open("rb") as f:
+        for _, channel, _ in make_reader(f, validate_crcs=True).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
 
 
 def read_joint_states_by_stamp(bag: Path, topic: str, field: str) -> dict[int, np.ndarray]:

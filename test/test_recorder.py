@@ -251,7 +251,7 @@ def test_records_everything_published_and_reads_back(ros: Ros, tmp_path: Path) -
     assert 0 < counts[BEST_EFFORT] <= N  # best effort may drop over DDS; on localhost it rarely does
 
     files = sorted(p.name for p in bag.iterdir())
-    assert files == ["metadata.yaml", "recording.mcap"]
+    assert files == ["metadata.yaml", "recording_0.mcap"]
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["version"] == 9
     assert info["storage_identifier"] == "mcap"
@@ -288,7 +288,7 @@ def test_records_everything_published_and_reads_back(ros: Ros, tmp_path: Path) -
     # The independent mcap reader, chunk CRCs checked, decodes the same; publish time is the DDS source time.
     mcap_got: dict[str, list[int]] = defaultdict(list)
     sequences: dict[str, list[int]] = defaultdict(list)
-    with (bag / "recording.mcap").open("rb") as f:
+    with (bag / "recording_0.mcap").open("rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
@@ -348,7 +348,7 @@ def test_lifecycle_errors_and_empty_bag(ros: Ros, tmp_path: Path) -> None:
     assert info["message_count"] == 0 and info["starting_time"]["nanoseconds_since_epoch"] == 0
     with AnyReader([bag], default_typestore=typestore()) as reader:
         assert list(reader.messages()) == []
-    with (bag / "empty.mcap").open("rb") as f:
+    with (bag / "empty_0.mcap").open("rb") as f:
         assert list(make_reader(f, validate_crcs=True).iter_messages()) == []
 
 

@@ -120,7 +120,7 @@ def test_anyreader_round_trip(run: tuple) -> None:
 def test_mcap_reader_round_trip(run: tuple) -> None:
     trace, cfg, bag, _ = run
     got: dict[str, tuple[list, list, list, list]] = {t.name: ([], [], [], []) for t in topics.RUN_TOPICS}
-    with (bag / "run.mcap").open("rb") as f:
+    with (bag / "run_0.mcap").open("rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
@@ -156,7 +156,7 @@ def chunks_and_indexes(mcap_file: Path) -> list[tuple[Chunk, list[MessageIndex]]
 
 def test_chunks_carry_crc_and_message_indexes_point_at_messages(run: tuple) -> None:
     trace, _, bag, _ = run
-    chunks = chunks_and_indexes(bag / "run.mcap")
+    chunks = chunks_and_indexes(bag / "run_0.mcap")
     assert len(chunks) > 1  # 1000 samples are about 1.4 MB: the bulk path must split chunks
     indexed = 0
     for chunk, indexes in chunks:

@@ -37,6 +37,10 @@ class NotABagError(RunBagError, FileNotFoundError):
         super().__init__(f"'{path}' is not a rosbag2 bag directory: {why}")
 
 
+class CorruptBagError(RunBagError):
+    """A bag's files cannot be parsed: truncated, corrupt, or not what ``metadata.yaml`` says."""
+
+
 class MissingTopicError(RunBagError):
     """A topic the run needs is not in the bag (no connection for it)."""
 

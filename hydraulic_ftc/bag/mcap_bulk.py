@@ -17,6 +17,7 @@ breaks this shows up there.
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections import defaultdict
@@ -30,6 +31,8 @@ from numpy.typing import NDArray
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
+
+from hydraulic_ftc.bag.errors import BagError
 
 CHUNK_SIZE = 2**20
 """A chunk is closed once its uncompressed content exceeds this [bytes], as in rosbags' McapWriter."""
@@ -186,3 +189,28 @@ class BulkWriter(Writer):
             self.counts[c.id] += m
         self.min_timestamp = min(self.min_timestamp, int(np.min(timestamps)))
         self.max_timestamp = max(self.max_timestamp, int(np.max(timestamps)))
+
+
+def name_as_rosbag2(writer: Writer) -> Path:
+    """Rename an opened writer's MCAP file to ``<name>_0.mcap``, as ``ros2 bag record`` names it; returns the path.
+
+    rosbags' MCAP storage names its file ``<name>.mcap`` and cannot be told otherwise.
+    Call this right after ``open``, before a chunk reaches the file: a rename keeps
+    the open file (POSIX), and ``Writer.close`` lists ``storage.path``'s name in
+    metadata.yaml.
+
+    Raises
+    ------
+    BagError
+        The file cannot be renamed.
+    """
+    storage = writer.storage
+    if not isinstance(storage, McapWriter):
+        raise BagError(f"bag {writer.path} is not open on MCAP storage")
+    target = writer.path / f"{writer.path.name}_0.mcap"
+    try:
+        os.rename(storage.path, target)
+    except OSError as exc:
+        raise BagError(f"cannot name the bag file {target}: {exc}") from exc
+    storage.path = target
+    return target

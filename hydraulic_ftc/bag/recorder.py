@@ -4,7 +4,7 @@
 the node (and whoever spins it) decides the executor and the lifetime, the
 recorder adds subscriptions and two steady-clock timers to it. The bag has the
 layout of :mod:`hydraulic_ftc.bag.run_bag` (rosbag2 v9 directory with
-``metadata.yaml`` and one ``.mcap`` file, profile ``ros2``, chunked, chunk CRCs),
+``metadata.yaml`` and one ``<name>_0.mcap`` file, profile ``ros2``, chunked, chunk CRCs),
 so the tools that read an offline run bag read a recording too.
 
 What each message gets, as rosbag2 (Jazzy) records it:
@@ -70,7 +70,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from hydraulic_ftc.bag.errors import BagError, BagExistsError, RecorderError
-from hydraulic_ftc.bag.mcap_bulk import CHUNK_SIZE, BulkMcapStorage, BulkWriter
+from hydraulic_ftc.bag.mcap_bulk import CHUNK_SIZE, BulkMcapStorage, BulkWriter, name_as_rosbag2
 
 BAG_VERSION = 9
 """rosbag2 format version written, as by :mod:`hydraulic_ftc.bag.run_bag`."""
@@ -361,6 +361,7 @@ class BagRecorder:
             raise BagExistsError(self._path) from exc
         except OSError as exc:
             raise BagError(f"cannot create bag '{self._path}': {exc}") from exc
+        name_as_rosbag2(writer)  # before the first chunk: only the MCAP header is in the file yet
         writer.set_custom_data("hydraulic_ftc.recorder.log_time", "node clock at receive [ns]")
         writer.set_custom_data("hydraulic_ftc.recorder.publish_time", "DDS source timestamp [ns, system clock]")
         writer.set_custom_data("hydraulic_ftc.recorder.node", self._node.get_fully_qualified_name())
@@ -373,6 +374,11 @@ class BagRecorder:
             self._node.create_timer(SCAN_PERIOD_S, self.scan, clock=steady),
             self._node.create_timer(FLUSH_PERIOD_S, self.flush, clock=steady),
         ]
+
+    @property
+    def file(self) -> Path:
+        """The bag's MCAP file, ``<name>_0.mcap`` as ``ros2 bag record`` names it."""
+        return self._path / f"{self._path.name}_0.mcap"
 
     def subscribed(self) -> dict[str, str]:
         """Topic -> message type of the subscriptions made so far."""

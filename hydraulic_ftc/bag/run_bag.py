@@ -24,7 +24,7 @@ from hydraulic_ftc import topics
 from hydraulic_ftc.arm import Array
 from hydraulic_ftc.bag.cdr import JointStateLayout
 from hydraulic_ftc.bag.errors import BagError, BagExistsError
-from hydraulic_ftc.bag.mcap_bulk import BulkWriter
+from hydraulic_ftc.bag.mcap_bulk import BulkWriter, name_as_rosbag2
 from hydraulic_ftc.config import Config
 from hydraulic_ftc.simulation import Trace
 
@@ -137,6 +137,7 @@ def write_run_bag(trace: Trace, cfg: Config, path: Path) -> dict[str, int]:
     except WriterError as exc:  # created by someone else since the check above
         raise BagExistsError(path) from exc
     try:
+        name_as_rosbag2(writer)
         connections = [
             writer.add_connection(t.name, t.msgtype, typestore=ts, offered_qos_profiles=[QOS])
             for t in topics.RUN_TOPICS

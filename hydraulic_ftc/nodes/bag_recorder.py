@@ -10,10 +10,6 @@ subscriptions (no deserialization), QoS adapted to the publishers' offers,
 publishers that appear later picked up by a discovery scan (every 0.2 s), log
 time = receive time, publish time = DDS source timestamp. This node adds:
 
-* **rosbag2's layout**: the bag directory ``<name>/`` holds ``metadata.yaml`` and
-  ``<name>_0.mcap`` (``ros2 bag record`` names its first file so; rosbags' writer
-  names it ``<name>.mcap`` and cannot be told otherwise, so the file is renamed
-  right after it is created, before anything but the header is in it).
 * **zstd chunk compression** (``compression:=zstd``): each MCAP chunk is
   compressed (level 1, rosbag2's ``zstd_fast`` preset), the storage-level
   compression of rosbag2's MCAP plugin, so metadata.yaml's ``compression_mode``
@@ -144,12 +140,12 @@ PARAMETERS: dict[str, tuple[Parameter.Type, Any, ParameterDescriptor]] = {
 
 
 class _Rosbag2Recorder(BagRecorder):
-    """A :class:`BagRecorder` whose file is ``<dir>_0.mcap``, optionally zstd-chunked, and fsynced periodically.
+    """A :class:`BagRecorder` whose chunks are optionally zstd-compressed, and whose file is fsynced periodically.
 
-    rosbags' MCAP storage fixes the file name (``<dir>.mcap``) and the chunk
-    compressor when it is created, and ``BagRecorder.start`` creates it; both are
-    changed right after, while the recorder's lock is held and before the
-    executor spins, so that no chunk, only the header, has reached the file yet.
+    rosbags' MCAP storage fixes the chunk compressor when it is created, and
+    ``BagRecorder.start`` creates it; it is changed right after, while the
+    recorder's lock is held and before the executor spins, so that no chunk, only
+    the header, has reached the file yet.
     """
 
     def __init__(self, node: Node, path: Path, *, compression: str, **kwargs: Any) -> None:
@@ -158,11 +154,6 @@ class _Rosbag2Recorder(BagRecorder):
         self._fsync_fd: int | None = None
         self._fsync_stop = threading.Event()
         self._fsync_thread: threading.Thread | None = None
-
-    @property
-    def file(self) -> Path:
-        """The bag's MCAP file."""
-        return self.path / f"{self.path.name}_0.mcap"
 
     def start(self) -> None:
         super().start()
@@ -173,13 +164,6 @@ class _Rosbag2Recorder(BagRecorder):
                 return
             if storage.chunks:  # pragma: no cover - rosbags changed: a chunk was written during start
                 raise RecorderError("rosbags wrote a chunk before the recorder could configure the file")
-            # A rename keeps the open file (POSIX); rosbags' Writer.close names the file in metadata.yaml
-            # after storage.path.
-            try:
-                os.rename(storage.path, self.file)
-            except OSError as exc:
-                raise BagError(f"cannot name the bag file {self.file}: {exc}") from exc
-            storage.path = self.file
             if self._compression == "zstd":
                 import zstandard
 

@@ -31,11 +31,11 @@ from pathlib import Path, PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 
 from hydraulic_ftc import topics
-from hydraulic_ftc.bag.errors import MissingTopicError, NotABagError, RunBagError
+from hydraulic_ftc.bag.errors import CorruptBagError, MissingTopicError, NotABagError, RunBagError
+from hydraulic_ftc.bag.metadata import RECOVER_HINT, read_metadata
 from hydraulic_ftc.config import Config, load_config
 from hydraulic_ftc.errors import ConfigError, HydraulicFtcError
 
@@ -47,13 +47,6 @@ DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 NS_PER_S = 1_000_000_000
 WALL_CLOCK_NS = 10**17
 """Stamps above this (1973) are wall-clock times; below, simulation times from 0."""
-
-RECOVER_HINT = "if it is a recording that did not close, 'hydraulic-ftc bag recover' may rebuild it"
-
-
-class CorruptBagError(RunBagError):
-    """A bag's files cannot be parsed: truncated, corrupt, or not what ``metadata.yaml`` says."""
-
 
 class MissingConfigError(ConfigError):
     """A tool needs the model, and BAG is a bag directory given without ``--config``."""
@@ -189,29 +182,6 @@ class BagScan:
     message_count: int
     custom_data: dict[str, str]
     topics: dict[str, TopicScan] = field(default_factory=dict)
-
-
-def read_metadata(bag: Path) -> dict[str, Any]:
-    """``rosbag2_bagfile_information`` of ``bag/metadata.yaml``.
-
-    Raises
-    ------
-    NotABagError
-        No ``metadata.yaml``.
-    CorruptBagError
-        It is not a rosbag2 metadata file.
-    """
-    meta = bag / "metadata.yaml"
-    if not meta.is_file():
-        raise NotABagError(bag, f"it has no metadata.yaml ({RECOVER_HINT})")
-    try:
-        doc = yaml.load(meta.read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
-        info = doc["rosbag2_bagfile_information"]
-        if not isinstance(info, dict):
-            raise TypeError("rosbag2_bagfile_information is not a mapping")
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
-        raise CorruptBagError(f"bag '{bag}': metadata.yaml is not rosbag2 metadata ({exc})") from exc
-    return info
 
 
 def _header_types(msgtypes: set[str]) -> set[str]:
