@@ -35,7 +35,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "default.yaml"
 BIN = Path(sys.executable).parent
-NODES = ("plant_simulator", "ftc_observer", "ftc_controller", "trajectory_generator")
+NODES = ("plant_simulator", "ftc_observer", "ftc_controller", "trajectory_generator", "bag_recorder")
 TICKS = os.sysconf("SC_CLK_TCK")
 
 
@@ -76,7 +76,7 @@ class CpuSampler(threading.Thread):
             time.sleep(0.5)
 
     def _processes(self) -> dict[str, int]:
-        out = {"launcher+recorder": self.launcher_pid}
+        out = {"launcher": self.launcher_pid}
         for name in NODES:
             found = subprocess.run(["pgrep", "-f", f"{BIN / name} "], capture_output=True, text=True).stdout.split()
             if found:

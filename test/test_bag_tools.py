@@ -257,8 +257,20 @@ def test_scan_by_the_mcap_indexes_equals_the_mcap_record_iterator(
 ) -> None:
     from hydraulic_ftc.tools import common
 
+    indexed = common._scan_indexed
+    taken: list[bool] = []
+
+    def spy(*args: object) -> dict | None:
+        out = indexed(*args)
+        taken.append(out is not None)
+        return out
+
     for bag in (run_dir / "bag", gap_bag):
-        fast = scan_bag(bag)
+        with monkeypatch.context() as m:
+            m.setattr(common, "_scan_indexed", spy)
+            fast = scan_bag(bag)
+        assert taken and all(taken), f"{bag}: the scan fell back from the MCAP indexes"
+        taken.clear()
         with monkeypatch.context() as m:
             m.setattr(common, "_scan_indexed", lambda *args: None)
             slow = scan_bag(bag)

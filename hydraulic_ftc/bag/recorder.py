@@ -71,6 +71,7 @@ from rosbags.typesys.store import Typestore
 
 from hydraulic_ftc.bag.errors import BagError, BagExistsError, RecorderError
 from hydraulic_ftc.bag.mcap_bulk import CHUNK_SIZE, BulkMcapStorage, BulkWriter, name_as_rosbag2
+from hydraulic_ftc.bag.qos import common_policies
 
 BAG_VERSION = 9
 """rosbag2 format version written, as by :mod:`hydraulic_ftc.bag.run_bag`."""
@@ -115,8 +116,7 @@ def adapted_qos(offers: Sequence[QoSProfile], depth: int = DEPTH) -> QoSProfile:
     TRANSIENT_LOCAL if every publisher offers it, else VOLATILE; KEEP_LAST
     ``depth`` so that bursts wait in the queue instead of being overwritten.
     """
-    reliable = bool(offers) and all(o.reliability == ReliabilityPolicy.RELIABLE for o in offers)
-    transient = bool(offers) and all(o.durability == DurabilityPolicy.TRANSIENT_LOCAL for o in offers)
+    reliable, transient = common_policies(offers)
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=depth,

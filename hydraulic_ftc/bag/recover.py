@@ -48,9 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import lz4.frame
 import yaml
-import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
@@ -59,6 +57,7 @@ from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
 from hydraulic_ftc.bag.errors import NoMcapFileError, NotMcapError, RecoverError, UnrecoverableError
+from hydraulic_ftc.bag.mcap_chunks import ChunkDecodeError, decompress
 
 BAG_VERSION = 9
 """rosbag2 metadata version written."""
@@ -227,19 +226,6 @@ def _parse_channel(body: _Body) -> tuple[int, _Channel]:
     return cid, _Channel(schema_id, body.string(), body.string(), body.string_map())
 
 
-def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
-    try:
-        if compression == "":
-            return bytes(data)
-        if compression == "zstd":
-            return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
-        if compression == "lz4":
-            return lz4.frame.decompress(bytes(data))
-    except (zstandard.ZstdError, RuntimeError, ValueError) as exc:  # lz4 raises RuntimeError on damaged frames
-        raise _DamageError(f"chunk does not decompress ({compression}): {exc}") from exc
-    raise _DamageError(f"chunk compression {compression!r} is not one of none, zstd, lz4")
-
-
 @dataclass
 class _Scan:
     """What the intact prefix of a file holds, as it is read (the schemas and channels so far, the counts)."""
@@ -351,7 +337,10 @@ def _chunk_records(body: bytes, scan: _Scan) -> tuple[str, list[tuple[int, Any]]
     _start, _end, size, crc = b.unpack(_CHUNK_FIELDS)
     compression = b.string()
     data = b.take(b.u64())
-    raw = _decompress(compression, data, size)
+    try:
+        raw = decompress(compression, data, size)
+    except ChunkDecodeError as exc:
+        raise _DamageError(str(exc)) from exc
     if len(raw) != size:
         raise _DamageError(f"chunk decompresses to {len(raw)} bytes, not the {size} it declares")
     if crc and zlib.crc32(raw) != crc:

@@ -77,6 +77,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hydraulic_ftc.bag.errors import BagError, MissingTopicError, NotABagError
+from hydraulic_ftc.bag.qos import common_policies
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -200,8 +201,8 @@ def replay_qos(offers: Sequence[Any]) -> Any:
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    reliable = all(o.reliability.name == "RELIABLE" for o in offers)
-    transient = bool(offers) and all(o.durability.name == "TRANSIENT_LOCAL" for o in offers)
+    reliable, transient = common_policies(offers)
+    reliable = reliable or not offers
     known = [
         o
         for o in offers

@@ -47,7 +47,6 @@ first one whose ground truth (angles, velocities, torques) is missing or not fin
 from __future__ import annotations
 
 import struct
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -66,6 +65,7 @@ from hydraulic_ftc import topics
 from hydraulic_ftc.arm import Array
 from hydraulic_ftc.bag.cdr import ARRAYS, JointStateLayout
 from hydraulic_ftc.bag.errors import ChannelError, MissingTopicError, NotABagError, RunBagError
+from hydraulic_ftc.bag.mcap_chunks import IndexedChunk, message_heads, read_indexed_chunk
 from hydraulic_ftc.bag.run_bag import typestore
 from hydraulic_ftc.config import Config, load_config
 from hydraulic_ftc.simulation import Trace
@@ -74,9 +74,6 @@ NO_COMMAND = -1
 """``ctrl_status`` of a sample for which the bag holds no ``/valve_command``."""
 
 _NS_PER_S = 1_000_000_000
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
-_MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, record length, channel id, sequence, log time, publish time
-_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, uncompressed crc
 
 
 @dataclass
@@ -279,38 +276,22 @@ def _mcap_files(path: Path, reader: Reader) -> list[Path] | None:
         return None  # rosbags opened it, so let rosbags read it
 
 
-def _decompress(data: memoryview, compression: str, size: int) -> bytes | memoryview | None:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
+def _gather(chunk: IndexedChunk, offsets: NDArray[np.int64], channel: int) -> NDArray[np.uint8] | list[bytes] | None:
+    """The payloads of the message records at ``offsets`` (all of ``channel``), as rows when of one size.
 
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
-
-        return lz4.frame.decompress(data)
-    return None
-
-
-def _gather(records: NDArray[np.uint8], offsets: NDArray[np.int64], channel: int) -> NDArray[np.uint8] | list[bytes]:
-    """The payloads of the message records at ``offsets`` (all of ``channel``), as rows when of one size."""
-    if offsets.size and (offsets.min() < 0 or offsets.max() + _MESSAGE_HEAD > records.size):
-        raise RunBagError(f"MCAP message index of channel {channel} points outside its chunk")
-    head = np.lib.stride_tricks.sliding_window_view(records, _MESSAGE_HEAD)[offsets]
-    lengths = np.ascontiguousarray(head[:, 1:9]).view("<u8")[:, 0].astype(np.int64)
-    ids = np.ascontiguousarray(head[:, 9:11]).view("<u2")[:, 0]
-    if np.any(head[:, 0] != _OP_MESSAGE) or np.any(ids != channel) or np.any(lengths < _MESSAGE_HEAD - 9):
-        raise RunBagError(f"MCAP message index of channel {channel} does not point at its message records")
-    if np.any(offsets + 9 + lengths > records.size):
-        raise RunBagError(f"MCAP message of channel {channel} overruns its chunk")
-    sizes = lengths - (_MESSAGE_HEAD - 9)
+    None if the index does not point at that channel's message records.
+    """
+    records = chunk.records
+    heads = message_heads(records, offsets, channel)
+    if heads is None:
+        return None
+    sizes = heads.size
     if sizes.size and np.all(sizes == sizes[0]):
         size = int(sizes[0])
         if size == 0:
             return np.empty((offsets.size, 0), np.uint8)
-        return np.lib.stride_tricks.sliding_window_view(records, size)[offsets + _MESSAGE_HEAD].copy()
-    return [records[o + _MESSAGE_HEAD : o + _MESSAGE_HEAD + s].tobytes() for o, s in zip(offsets, sizes, strict=True)]
+        return np.lib.stride_tricks.sliding_window_view(records, size)[heads.start].copy()
+    return [records[o : o + s].tobytes() for o, s in zip(heads.start, sizes, strict=True)]
 
 
 def _read_mcap_indexed(files: list[Path], wanted: set[str]) -> dict[str, _Raw] | None:
@@ -346,37 +327,17 @@ def _read_mcap_indexed(files: list[Path], wanted: set[str]) -> dict[str, _Raw] |
 
 def _read_chunk(f: BinaryIO, ci: ChunkIndex, channels: dict[int, str], counts: dict[int, int], raw: dict) -> bool:
     """Gather the wanted channels' messages of one chunk by its message indexes; False when it does not parse."""
-    f.seek(ci.chunk_start_offset)
-    block = f.read(ci.chunk_length + ci.message_index_length)
-    if len(block) != ci.chunk_length + ci.message_index_length:
+    chunk = read_indexed_chunk(f, ci, channels)
+    if chunk is None:
         return False
-    op, _, _, _, usize, crc = _CHUNK_HEAD.unpack_from(block, 0)
-    if op != _OP_CHUNK:
-        return False
-    (clen,) = struct.unpack_from("<I", block, _CHUNK_HEAD.size)
-    start = _CHUNK_HEAD.size + 4 + clen
-    compression = block[_CHUNK_HEAD.size + 4 : start].decode()
-    (rlen,) = struct.unpack_from("<Q", block, start)
-    data = _decompress(memoryview(block)[start + 8 : start + 8 + rlen], compression, usize)
-    if data is None or len(data) != usize:
-        return False
-    if crc and zlib.crc32(data) != crc:
-        raise RunBagError(f"MCAP chunk at offset {ci.chunk_start_offset}: CRC mismatch, the bag is corrupt")
-    records = np.frombuffer(data, np.uint8)
-    for cid, offset in ci.message_index_offsets.items():
-        if cid not in channels:
-            continue
-        mo = offset - ci.chunk_start_offset
-        if not ci.chunk_length <= mo <= len(block) - 15:
-            return False
-        op, _, index_cid, n = struct.unpack_from("<BQHI", block, mo)
-        if op != _OP_MESSAGE_INDEX or index_cid != cid or n % 16 or mo + 15 + n > len(block):
-            return False
-        index = np.frombuffer(block, "<u8", count=n // 8, offset=mo + 15).reshape(-1, 2).astype(np.int64)
+    for cid, index in chunk.index.items():
         if not index.shape[0]:
             continue
+        payloads = _gather(chunk, index[:, 1], cid)
+        if payloads is None:
+            return False
         raw[channels[cid]].log_ns.append(index[:, 0])
-        raw[channels[cid]].blocks.append(_gather(records, index[:, 1], cid))
+        raw[channels[cid]].blocks.append(payloads)
         counts[cid] += index.shape[0]
     return True
 

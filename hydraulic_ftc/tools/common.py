@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from hydraulic_ftc import topics
 from hydraulic_ftc.bag.errors import CorruptBagError, MissingTopicError, NotABagError, RunBagError
+from hydraulic_ftc.bag.mcap_chunks import message_heads, read_indexed_chunk
 from hydraulic_ftc.bag.metadata import RECOVER_HINT, read_metadata
 from hydraulic_ftc.config import Config, load_config
 from hydraulic_ftc.errors import ConfigError, HydraulicFtcError
@@ -341,10 +342,6 @@ def _scan_mcap(
                     entry[4].append(message.data)
 
 
-_MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # MCAP Message record: opcode, length, channel id, sequence, log, publish time
-_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, uncompressed crc
-
-
 def _scan_indexed(
     f: Any, summary: Any, wanted: dict[int, str], stamped: set[int], payload_topics: set[str] | frozenset[str]
 ) -> dict[str, tuple] | None:
@@ -352,10 +349,6 @@ def _scan_indexed(
 
     None when the file cannot be read this way (then the caller iterates its records).
     """
-    import zlib
-
-    from hydraulic_ftc.bag.run_reader import _decompress
-
     if summary.statistics is None:
         return None
     out: dict[str, tuple[list, list, list, list]] = {t: ([], [], [], []) for t in wanted.values()}
@@ -363,53 +356,24 @@ def _scan_indexed(
     for ci in summary.chunk_indexes:
         if not any(cid in wanted for cid in ci.message_index_offsets):
             continue
-        f.seek(ci.chunk_start_offset)
-        block = f.read(ci.chunk_length + ci.message_index_length)
-        if len(block) != ci.chunk_length + ci.message_index_length:
-            raise CorruptBagError(f"MCAP chunk at offset {ci.chunk_start_offset} is cut short: the file is truncated")
-        op, _, _, _, usize, crc = _CHUNK_HEAD.unpack_from(block, 0)
-        if op != 0x06:
+        chunk = read_indexed_chunk(f, ci, wanted)
+        if chunk is None:
             return None
-        (clen,) = struct.unpack_from("<I", block, _CHUNK_HEAD.size)
-        at = _CHUNK_HEAD.size + 4 + clen
-        compression = block[_CHUNK_HEAD.size + 4 : at].decode()
-        (rlen,) = struct.unpack_from("<Q", block, at)
-        data = _decompress(memoryview(block)[at + 8 : at + 8 + rlen], compression, usize)
-        if data is None or len(data) != usize:
-            return None
-        if crc and zlib.crc32(data) != crc:
-            raise CorruptBagError(f"MCAP chunk at offset {ci.chunk_start_offset}: CRC mismatch, the bag is corrupt")
-        records = np.frombuffer(data, np.uint8)
-        for cid, offset in ci.message_index_offsets.items():
-            if cid not in wanted:
-                continue
-            mo = offset - ci.chunk_start_offset
-            if not ci.chunk_length <= mo <= len(block) - 15:
-                return None
-            op, _, index_cid, n = struct.unpack_from("<BQHI", block, mo)
-            if op != 0x07 or index_cid != cid or n % 16 or mo + 15 + n > len(block):
-                return None
-            index = np.frombuffer(block, "<u8", count=n // 8, offset=mo + 15).reshape(-1, 2).astype(np.int64)
+        records = chunk.records
+        for cid, index in chunk.index.items():
             if not index.shape[0]:
                 continue
-            offsets = index[:, 1]
-            if offsets.min() < 0 or offsets.max() + _MESSAGE_HEAD > records.size:
+            heads = message_heads(records, index[:, 1], cid)
+            if heads is None:
                 return None
-            head = np.lib.stride_tricks.sliding_window_view(records, _MESSAGE_HEAD)[offsets]
-            lengths = np.ascontiguousarray(head[:, 1:9]).view("<u8")[:, 0].astype(np.int64)
-            ids = np.ascontiguousarray(head[:, 9:11]).view("<u2")[:, 0]
-            if np.any(head[:, 0] != 0x05) or np.any(ids != cid) or np.any(offsets + 9 + lengths > records.size):
-                return None
-            sizes = lengths - (_MESSAGE_HEAD - 9)
             logs, seqs, stamps, payloads = out[wanted[cid]]
-            logs.extend(np.ascontiguousarray(head[:, 15:23]).view("<u8")[:, 0].astype(np.int64).tolist())
-            seqs.extend(np.ascontiguousarray(head[:, 11:15]).view("<u4")[:, 0].astype(np.int64).tolist())
-            starts = offsets + _MESSAGE_HEAD
+            logs.extend(heads.log_ns.tolist())
+            seqs.extend(heads.sequence.tolist())
             if cid in stamped:
-                stamps.extend(_stamps_in_place(records, starts, sizes))
+                stamps.extend(_stamps_in_place(records, heads.start, heads.size))
             if wanted[cid] in payload_topics:
-                raw = data if isinstance(data, bytes) else bytes(data)
-                payloads.extend(raw[s : s + z] for s, z in zip(starts.tolist(), sizes.tolist(), strict=True))
+                raw = chunk.data if isinstance(chunk.data, bytes) else bytes(chunk.data)
+                payloads.extend(raw[s : s + z] for s, z in zip(heads.start.tolist(), heads.size.tolist(), strict=True))
             counts[cid] += index.shape[0]
     stats = summary.statistics.channel_message_counts
     if any(counts[cid] != stats.get(cid, 0) for cid in wanted):
