@@ -78,7 +78,9 @@ class CpuSampler(threading.Thread):
     def _processes(self) -> dict[str, int]:
         out = {"launcher": self.launcher_pid}
         for name in NODES:
-            found = subprocess.run(["pgrep", "-f", f"{BIN / name} "], capture_output=True, text=True).stdout.split()
+            found = subprocess.run(
+                ["pgrep", "-P", str(self.launcher_pid), "-f", f"{BIN / name} "], capture_output=True, text=True
+            ).stdout.split()
             if found:
                 out[name] = int(found[0])
         return out

@@ -147,7 +147,7 @@ def publisher_main(topics: list[str], rate_per_topic: float, duration: float) ->
 
 
 def recorder_main(output: Path, topics: list[str]) -> int:
-    """BagRecorder on a node spun by the EventsExecutor, as the launcher records, until SIGINT."""
+    """BagRecorder on a node spun by the EventsExecutor, as the bag_recorder node runs it, until SIGINT."""
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions

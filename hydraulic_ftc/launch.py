@@ -58,6 +58,18 @@ EDGES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 CLOCK_EDGE = ("/clock", "plant_simulator", ("trajectory_generator",))
 
 
+# Runs before each node's command, then execs it: the kernel sends SIGINT to the node when the launcher dies
+# (SIGKILL included), so no node and no recorder outlives it (prctl's PR_SET_PDEATHSIG survives execve).
+# A wrapper and not Popen's preexec_fn, which is not safe in a process with threads (DDS has several).
+_PARENT_DEATH_SIGINT = """
+import ctypes, os, signal, sys
+ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGINT), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+if os.getppid() != int(sys.argv[1]):  # the launcher died before prctl took effect
+    sys.exit(1)
+os.execvp(sys.argv[2], sys.argv[2:])
+"""
+
+
 class LaunchError(HydraulicFtcError):
     """The graph could not be started, or a node died while it ran."""
 
@@ -197,7 +209,7 @@ class GraphLauncher:
         log_path = logs / f"{name}.log"
         with log_path.open("wb") as out:
             proc = subprocess.Popen(
-                command,
+                [sys.executable, "-c", _PARENT_DEATH_SIGINT, str(os.getpid()), *command],
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 env=self._env(),
@@ -268,9 +280,12 @@ class GraphLauncher:
         try:
             if note:
                 report = recover(self.bag_dir)
-                note += f"; recovered {report.message_count} messages from {report.chunks} intact chunks"
+                if report.complete:
+                    note += "; the bag was finalised all the same"
+                else:
+                    note += f"; recovered {report.message_count} messages from {report.chunks} intact chunks"
             return message_counts(self.bag_dir), note
-        except BagError as exc:
+        except (BagError, OSError) as exc:
             return {}, f"{note}; the bag could not be read: {exc}" if note else f"the bag could not be read: {exc}"
 
     # -- the launcher's own node ---------------------------------------------
@@ -284,12 +299,15 @@ class GraphLauncher:
                 values["message"] = s.message
                 self.diagnostics[s.name] = values
 
-    def _wait(self, what: str, ready: Callable[[], bool], timeout: float) -> None:
+    def _wait(
+        self, what: str, ready: Callable[[], bool], timeout: float, missing: Callable[[], object] | None = None
+    ) -> None:
         deadline = time.monotonic() + timeout
         while not ready():
             self._raise_if_dead()
             if time.monotonic() > deadline:
-                raise LaunchError(f"timed out after {timeout:g} s waiting for {what}")
+                detail = f"; missing: {missing()}" if missing is not None else ""
+                raise LaunchError(f"timed out after {timeout:g} s waiting for {what}{detail}")
             time.sleep(0.02)
 
     def _edges_discovered(self, node) -> list[str]:  # type: ignore[no-untyped-def]
@@ -358,8 +376,17 @@ class GraphLauncher:
                 "every publisher and subscriber of the loop",
                 lambda: not self._edges_discovered(node),
                 30.0,
+                lambda: "; ".join(self._edges_discovered(node)),
             )
-            self._wait(f"{RECORDER} to match every publisher", lambda: not self._unrecorded(node), 30.0)
+            self._wait(
+                f"{RECORDER} to match every publisher",
+                lambda: not self._unrecorded(node),
+                30.0,
+                lambda: ", ".join(self._unrecorded(node)),
+            )
+            for key, why in self._recorder_status().items():
+                if key.startswith(("unmatched ", "skipped ")):
+                    self.log(f"warning: {RECORDER} does not record {key.split(' ', 1)[1]}: {why}")
             for role in managed:  # the plant last: its activation starts the loop
                 self._transition(clients, role, Transition.TRANSITION_ACTIVATE, "activate")
             run_start = time.monotonic()
@@ -373,15 +400,19 @@ class GraphLauncher:
             failed = dead.name if dead is not None else "launcher"
             raise
         finally:
-            killed = self.stop_processes()
-            if killed:
-                self.log(f"had to SIGKILL: {', '.join(killed)}")
-            counts, note = self.stop_recorder()  # last: it records the nodes' final reports
+            try:
+                killed = self.stop_processes()
+                if killed:
+                    self.log(f"had to SIGKILL: {', '.join(killed)}")
+            finally:  # even on a second Ctrl-C: the bag must be finalised
+                counts, note = self.stop_recorder()  # last: it records the nodes' final reports
             if note:
                 self.log(f"bag: {note}")
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown(context=context)
+            if failed is None and note:
+                failed = RECORDER
             self.result = LaunchResult(
                 counts,
                 dict(self.diagnostics),
@@ -390,6 +421,9 @@ class GraphLauncher:
                 getattr(self, "run_s", float("nan")),
                 note,
             )
+        if failed == RECORDER:
+            tail = self.recorder.tail() if self.recorder else ""
+            raise LaunchError(f"{RECORDER}: {note}; its last output:\n{tail}")
         return self.result
 
     def _recorder_status(self) -> dict[str, str]:
@@ -400,10 +434,14 @@ class GraphLauncher:
         """Recorded topics with publishers in the graph that the recorder has not matched yet."""
         status = self._recorder_status()
         # A replacement (a driver) need not publish the simulation-only topics: only topics with publishers count.
+        # A publisher the recorder cannot match (incompatible QoS) or will not record it reports itself, and the
+        # run goes on without it: that is a warning, not a reason to wait.
         return [
             topic
             for topic in self.recorded_topics()
             if int(status.get(f"matched {topic}", 0)) < node.count_publishers(topic)
+            and f"unmatched {topic}" not in status
+            and f"skipped {topic}" not in status
         ]
 
     @staticmethod

@@ -69,8 +69,8 @@ CONTROLLER_STATE = Topic(
     "/ftc_controller/state",
     JOINT_STATE,
     "ftc_controller",
-    "controller internals",
-    (("e1", "rad"), ("e2", "rad/s"), ("xi", "rad/s^2"), ("v", "rad/s^3"), ("xs", "m")),
+    "controller internals and the law's status code (0 ok; any other: the safe output was commanded)",
+    (("e1", "rad"), ("e2", "rad/s"), ("xi", "rad/s^2"), ("v", "rad/s^3"), ("xs", "m"), ("status", "code")),
 )
 
 RUN_TOPICS: tuple[Topic, ...] = (

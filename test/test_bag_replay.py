@@ -393,6 +393,54 @@ def test_loop_repeats_until_ctrl_c(synthetic_bag: Path) -> None:
     assert stamps[: 3 * COUNT] == [i * PERIOD_NS for i in range(COUNT)] * 3
 
 
+_STOPPABLE_READER = """
+import sys, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+rclpy.init()
+node = rclpy.create_node("stoppable_reader")
+qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+node.create_subscription(JointState, "/a", lambda _: print("got", flush=True), qos, raw=True)
+rclpy.spin(node)
+"""
+
+
+def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> None:
+    """The replay waits for reliable readers' acknowledgements before it exits, and names what was not acked."""
+    domain = next(_DOMAINS)
+    reader = subprocess.Popen(
+        [sys.executable, "-c", _STOPPABLE_READER], stdout=subprocess.PIPE, text=True, env=_env(domain)
+    )
+    replay = None
+    try:
+        # Slow enough (2.5 s) that the reader is stopped while the replay still publishes.
+        replay = subprocess.Popen(
+            [
+                *(str(BIN / "hydraulic-ftc"), "bag", "replay", str(synthetic_bag), "--topics", "/a"),
+                *("--rate", "0.2", "--wait-for-subscribers", "1", "--clock", "none"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_env(domain),
+        )
+        assert reader.stdout is not None
+        assert reader.stdout.readline().strip() == "got", "the reader got no message"
+        reader.send_signal(signal.SIGSTOP)  # its DDS threads stop too: nothing more is acknowledged
+        started = time.monotonic()
+        out, err = replay.communicate(timeout=60)
+        waited = time.monotonic() - started
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.kill()
+        reader.wait()
+        if replay is not None and replay.poll() is None:
+            replay.kill()
+    assert replay.returncode == 0, out + err
+    assert "not every reliable reader acknowledged" in out and "/a" in out.split("acknowledged")[-1], out
+    assert waited >= 5.0, f"the replay gave up on the acknowledgements after {waited:.1f} s, not 5 s"
+
+
 # -- pieces that need no DDS ----------------------------------------------------------------------
 
 

@@ -324,7 +324,7 @@ def test_export_matches_an_independent_decode(run_dir: Path, tmp_path: Path) -> 
                     want = np.array([getattr(got[s], fieldname)[i] for s in stamps])
                     np.testing.assert_array_equal(values, want, err_msg=name)  # exact: repr round-trips
                     expected_columns += 1
-    assert len(header) == 2 + expected_columns == 40
+    assert len(header) == 2 + expected_columns == 42
 
 
 def test_export_of_chosen_topics_is_an_outer_join(gap_bag: Path, run_dir: Path, tmp_path: Path) -> None:

@@ -75,6 +75,7 @@ def test_lockstep_bag_equals_the_offline_simulation(lockstep_and_offline: tuple[
     np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
     for field in ("state", "xhat", "ctrl", "refs", "tau"):
         np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=0, atol=1e-9, err_msg=field)
+    np.testing.assert_array_equal(a.ctrl_status, b.ctrl_status)
 
 
 def test_lockstep_records_every_sample_and_converges(lockstep_and_offline: tuple[Path, Path]) -> None:

@@ -62,7 +62,12 @@ def expected(trace: Trace, joints: tuple[str, ...]) -> dict[str, Fields]:
         "/reference": (labels("q", "dq", "ddq", "dddq"), np.hstack([r[:, 0], r[:, 1], r[:, 2], r[:, 3]]), none, none),
         "/observer/joint_states": (list(joints), trace.xhat[:k, :n], trace.xhat[:k, n:], none),
         "/valve_command": (labels("u"), u, none, none),
-        "/ftc_controller/state": (labels("e1", "e2", "xi", "v", "xs"), np.hstack([e1, e2, xi, v, xs_req]), none, none),
+        "/ftc_controller/state": (
+            labels("e1", "e2", "xi", "v", "xs", "status"),
+            np.hstack([e1, e2, xi, v, xs_req, np.repeat(trace.ctrl_status[:k, None].astype(float), n, axis=1)]),
+            none,
+            none,
+        ),
     }
 
 

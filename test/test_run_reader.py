@@ -70,6 +70,18 @@ def test_round_trip_equals_the_simulation(run: tuple) -> None:
     assert got.n == trace.n
 
 
+def test_the_law_status_is_recorded_and_read_back(run: tuple, tmp_path: Path) -> None:
+    from hydraulic_ftc import controller as ctl
+
+    trace, cfg, _ = run
+    status = trace.ctrl_status.copy()
+    status[100:110] = ctl.SINGULAR_INPUT_GAIN
+    status[500] = ctl.NON_FINITE
+    write_run_bag(dataclasses.replace(trace, ctrl_status=status), cfg, tmp_path / "bag")
+    got = read_run_bag(tmp_path / "bag", cfg)
+    assert_array_equal(got.ctrl_status, status)
+
+
 def test_read_run_dir(run: tuple) -> None:
     _, cfg, run_dir = run
     got_cfg, got = read_run_dir(run_dir)
@@ -317,7 +329,9 @@ def live_bag(path: Path, storage: StoragePlugin = StoragePlugin.MCAP, compressio
                 b.js("/valve_command", stamp, ["joint2/u", "joint1/u"], v("u", k))
             labels = [f"{j}/{qty}" for j in rev for qty in ("xs", "v", "xi", "e2", "e1")]
             qtys = ("xs_req", "v", "xi", "e2", "e1")
-            b.js("/ftc_controller/state", stamp, labels, [sample_value(qty, j, k) for j in (1, 0) for qty in qtys])
+            values = [sample_value(qty, j, k) for j in (1, 0) for qty in qtys]
+            status = 2.0 if k == 1 else 0.0  # sample 1: the law gave the safe output
+            b.js("/ftc_controller/state", stamp, [*labels, "joint2/status", "joint1/status"], [*values, status, status])
     b.close()
 
 
@@ -366,7 +380,7 @@ def test_a_realtime_bag_is_aligned_on_the_sample_stamps(
     assert_array_equal(got.t, (SAMPLE_NS - SAMPLE_NS[0]) / 1e9)
     for name, want in expected_live().items():
         assert_array_equal(getattr(got, name), want, err_msg=name)
-    assert_array_equal(got.ctrl_status, [0, 0, 0, 0, NO_COMMAND, 0])
+    assert_array_equal(got.ctrl_status, [0, 2, 0, 0, NO_COMMAND, 0])
     assert_array_equal(got.plant_status, np.zeros(6))
     assert got.n_ok == 5  # sample 5 has no ground truth
 

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from hydraulic_ftc.bag.errors import CorruptBagError
 
-OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 0x03, 0x04, 0x05, 0x06, 0x07
+OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
 MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
 """Bytes before a Message record's payload: opcode, record length, channel id, sequence, log time, publish time."""
 CHUNK_HEAD = struct.Struct("<BQQQQI")
@@ -78,8 +78,9 @@ def read_indexed_chunk(f: BinaryIO, ci: ChunkIndex, wanted: Container[int]) -> I
     """Read the chunk that ``ci`` (from the file's summary) points at, with the wanted channels' indexes.
 
     None when it cannot be read this way: not a chunk record where the index
-    says, an unknown compression, or a message index that does not parse (the
-    caller then reads the file with a general reader).
+    says, an unknown compression, data that do not decompress, or a message
+    index that does not parse (the caller then reads the file with a general
+    reader, which reports the damage or reads what this one cannot).
 
     Raises
     ------
@@ -95,11 +96,11 @@ def read_indexed_chunk(f: BinaryIO, ci: ChunkIndex, wanted: Container[int]) -> I
         return None
     (clen,) = struct.unpack_from("<I", block, CHUNK_HEAD.size)
     at = CHUNK_HEAD.size + 4 + clen
-    compression = block[CHUNK_HEAD.size + 4 : at].decode()
-    (rlen,) = struct.unpack_from("<Q", block, at)
     try:
+        compression = block[CHUNK_HEAD.size + 4 : at].decode()
+        (rlen,) = struct.unpack_from("<Q", block, at)
         data = decompress(compression, memoryview(block)[at + 8 : at + 8 + rlen], usize)
-    except ChunkDecodeError:
+    except (UnicodeDecodeError, struct.error, ChunkDecodeError):
         return None
     if len(data) != usize:
         return None

@@ -11,8 +11,9 @@ def common_policies(offers: Sequence[Any]) -> tuple[bool, bool]:
 
     A reliable subscription does not match a best-effort publisher, nor a
     transient-local one a volatile publisher. ``offers`` are rclpy
-    ``QoSProfile`` or rosbags ``Qos`` objects (their policies compare by name);
-    no offers: neither.
+    ``QoSProfile`` or rosbags ``Qos`` objects (their policies compare by name).
+    No offers: neither; the replay, which must publish something, makes that
+    reliable (``bag.replay.replay_qos``).
     """
     reliable = bool(offers) and all(o.reliability.name == "RELIABLE" for o in offers)
     transient = bool(offers) and all(o.durability.name == "TRANSIENT_LOCAL" for o in offers)

@@ -361,7 +361,11 @@ class BagRecorder:
             raise BagExistsError(self._path) from exc
         except OSError as exc:
             raise BagError(f"cannot create bag '{self._path}': {exc}") from exc
-        name_as_rosbag2(writer)  # before the first chunk: only the MCAP header is in the file yet
+        try:
+            name_as_rosbag2(writer)  # before the first chunk: only the MCAP header is in the file yet
+        except BagError:
+            writer.close()
+            raise
         writer.set_custom_data("hydraulic_ftc.recorder.log_time", "node clock at receive [ns]")
         writer.set_custom_data("hydraulic_ftc.recorder.publish_time", "DDS source timestamp [ns, system clock]")
         writer.set_custom_data("hydraulic_ftc.recorder.node", self._node.get_fully_qualified_name())

@@ -24,9 +24,9 @@ is in complete chunks on disk. :func:`recover` turns that into a complete bag:
    list), ``type_description_hash`` and the time range.
 
 Files are never lost: the new MCAP is written next to the original under a
-temporary name, the original is kept as ``<name>.mcap.orig`` (a hard link, so it
-costs no space and no copy), and the new file is then renamed over ``<name>.mcap``
-atomically, so that the bag's file exists at every instant. A ``metadata.yaml``
+temporary name, the original is kept under its name plus ``.orig`` (``bag_0.mcap.orig``;
+a hard link, so it costs no space and no copy), and the new file is then renamed over
+the original's name atomically, so that the bag's file exists at every instant. A ``metadata.yaml``
 that was there is kept as ``metadata.yaml.orig``. If an ``.orig`` exists already
 the recovery refuses rather than overwrite an earlier original.
 
@@ -115,7 +115,7 @@ class RecoverReport:
     metadata_written: bool
     """A new ``metadata.yaml`` was written."""
     kept: tuple[Path, ...]
-    """Originals kept next to the bag's files (``<name>.mcap.orig``, ``metadata.yaml.orig``)."""
+    """Originals kept next to the bag's files (``<name>_0.mcap.orig``, ``metadata.yaml.orig``)."""
     topics: tuple[TopicReport, ...]
     start_ns: int
     """Earliest log time recovered [ns since the epoch]; 0 without messages."""

@@ -586,11 +586,16 @@ class BagReplay:
         from rclpy.duration import Duration
 
         deadline = time.monotonic() + self.ack_timeout_s
-        return [
-            topic
-            for topic, pub in pubs.items()
-            if not pub.wait_for_all_acked(Duration(nanoseconds=max(0, round((deadline - time.monotonic()) * _NS))))
-        ]
+        unacked = []
+        for topic, pub in pubs.items():
+            remaining = Duration(nanoseconds=max(0, round((deadline - time.monotonic()) * _NS)))
+            try:
+                acked = pub.wait_for_all_acked(remaining)
+            except Exception:  # an RMW without the call (RCLError "unsupported"): the replay itself is done
+                acked = False
+            if not acked:
+                unacked.append(topic)
+        return unacked
 
     def _run_timed(
         self, pubs: dict[str, Any], result: ReplayResult, progress: Callable[[int, int], None] | None

@@ -89,8 +89,16 @@ def _contents(trace: Trace, cfg: Config) -> dict[str, _Content]:
         topics.REFERENCE.name: channels(topics.REFERENCE, trace.refs[:k].reshape(k, trace.refs.shape[1] * n)),
         topics.OBSERVER_STATES.name: _Content(joints, xhat[:, 0:n], xhat[:, n : 2 * n]),
         topics.VALVE_COMMAND.name: channels(topics.VALVE_COMMAND, ctrl[:, 0]),
-        # ctrl rows are [u, xs_req, e1, e2, xi, v]; the topic's channels are e1, e2, xi, v, xs.
-        topics.CONTROLLER_STATE.name: channels(topics.CONTROLLER_STATE, ctrl[:, [2, 3, 4, 5, 1]].reshape(k, 5 * n)),
+        # ctrl rows are [u, xs_req, e1, e2, xi, v]; the topic's channels are e1, e2, xi, v, xs, status.
+        topics.CONTROLLER_STATE.name: channels(
+            topics.CONTROLLER_STATE,
+            np.hstack(
+                [
+                    ctrl[:, [2, 3, 4, 5, 1]].reshape(k, 5 * n),
+                    np.repeat(trace.ctrl_status[:k, None].astype(float), n, axis=1),
+                ]
+            ),
+        ),
     }
     if set(contents) != {t.name for t in topics.RUN_TOPICS}:
         raise BagError(f"run bag content is defined for {sorted(contents)}, not RUN_TOPICS")

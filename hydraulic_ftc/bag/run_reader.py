@@ -38,9 +38,9 @@ falling back to the generic one:
   bytes: only when every byte of every message is reproduced is the fast result
   used, else each message is deserialized by rosbags.
 
-What the bag does not hold: controller and plant status codes. ``ctrl_status``
-is 0 (ok) for a sample with a valve command and :data:`NO_COMMAND` for one
-without; ``plant_status`` is 0. ``n_ok`` is the number of samples before the
+Status codes: ``ctrl_status`` is the law's status from ``/ftc_controller/state``
+for a sample with a valve command and :data:`NO_COMMAND` for one without. The
+bag holds no plant status: ``plant_status`` is 0. ``n_ok`` is the number of samples before the
 first one whose ground truth (angles, velocities, torques) is missing or not finite.
 """
 
@@ -450,7 +450,7 @@ def trace_from_topics(decoded: dict[str, JointStates], cfg: Config) -> Trace:
     )
     u = exact(topics.VALVE_COMMAND, "position", _labels(topics.VALVE_COMMAND, joints))
     internals = exact(topics.CONTROLLER_STATE, "position", _labels(topics.CONTROLLER_STATE, joints))
-    e1, e2, xi, v, xs_req = (internals[:, i * n : (i + 1) * n] for i in range(5))
+    e1, e2, xi, v, xs_req, law_status = (internals[:, i * n : (i + 1) * n] for i in range(6))
     ctrl = np.stack([u, xs_req, e1, e2, xi, v], axis=1)
     ref = decoded[topics.REFERENCE.name]
     refs = _as_of(
@@ -459,7 +459,9 @@ def trace_from_topics(decoded: dict[str, JointStates], cfg: Config) -> Trace:
 
     # A command message is a command even if it holds NaN: look at the stamps, not at the values.
     commanded = np.isin(samples, decoded[topics.VALVE_COMMAND.name].stamps_ns)
-    ctrl_status = np.where(commanded, 0, NO_COMMAND).astype(np.int64)
+    # The law's status is the same on every joint's channel; a sample without a controller state counts as ok.
+    status = np.nan_to_num(law_status[:, 0], nan=0.0).astype(np.int64) if n else np.zeros(N, np.int64)
+    ctrl_status = np.where(commanded, status, NO_COMMAND).astype(np.int64)
     truth_ok = np.all(np.isfinite(np.hstack([q, qd, tau])), axis=1)
     n_ok = int(np.argmin(truth_ok)) if not truth_ok.all() else N
     stamps_ns = samples - samples[0] if N else samples.copy()

@@ -144,7 +144,8 @@ class FtcController(GraphNode):
         self.status = status
         self.last_ns = ns
         self.send(self.pub_u, self.codecs[VALVE_COMMAND.name].encode(ns, u))
-        self.send(self.pub_state, self.codecs[CONTROLLER_STATE.name].encode(ns, np.concatenate([e1, e2, xi, v, xs])))
+        internals = np.concatenate([e1, e2, xi, v, xs, np.full(n, float(status))])
+        self.send(self.pub_state, self.codecs[CONTROLLER_STATE.name].encode(ns, internals))
         end = time.monotonic_ns()
         self.timing.stop(start, end)
         if not self.lockstep:

@@ -18,7 +18,7 @@ whose size and CRC-32 check out, with their schemas, channels and messages. The 
 record that is cut short or damaged, and everything after it, is dropped (the bag
 recorder flushes a chunk at least once a second, so that is at most the last second).
 A new, complete MCAP (chunk and message indexes, statistics, CRCs) replaces the
-.mcap file, the original is kept as <name>.mcap.orig, and metadata.yaml (version 9:
+.mcap file, the original is kept as <file>.orig (e.g. bag_0.mcap.orig), and metadata.yaml (version 9:
 per-topic counts, offered QoS, type hashes, time range) is written from what was
 recovered. A bag that is complete already is left as it is (only a missing
 metadata.yaml is written).
