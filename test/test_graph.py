@@ -284,12 +284,8 @@ def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Pat
         # this launcher's observer, not any other on the machine
         found = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", victim_name], capture_output=True, text=True)
         victim = found.stdout.split()[0]
-        # Once the recorder has flushed chunks (every 0.5 s), so that its kill leaves something to recover.
-        mcap = tmp_path / "k" / "bag" / "bag_0.mcap"
-        deadline = time.monotonic() + 30.0
-        while mcap.stat().st_size < 100_000:
-            assert time.monotonic() < deadline, "the recorder wrote no chunks"
-            time.sleep(0.05)
+        # Once the recorder has a second of the run (it flushes every 0.5 s), so that its kill leaves something.
+        assert _wait_for_recorded(domain, "/joint_states", 1000, 60.0), "the recorder did not record the run"
         os.kill(int(victim), signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
@@ -310,6 +306,83 @@ def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Pat
         assert "recovered" in stdout, stdout
     else:
         assert summary["bag_note"] == "", "the recorder finalised the bag itself"
+
+
+def test_a_killed_launcher_takes_its_nodes_down_and_the_bag_is_finalised(tmp_path: Path) -> None:
+    domain = next(_DOMAINS)
+    proc = subprocess.Popen(
+        [
+            *(str(BIN / "hydraulic-ftc"), "launch", "--config", str(CONFIG), "--duration", "60"),
+            *("--output", str(tmp_path / "k"), "--domain-id", str(domain)),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=_env(domain),
+    )
+    children: list[int] = []
+    try:
+        assert _wait_for_message(domain, "/observer/joint_states", 90.0), "the graph did not come up"
+        found = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True)
+        children = [int(p) for p in found.stdout.split()]
+        assert len(children) == 5, f"four nodes and the recorder, not {found.stdout}"
+        assert _wait_for_recorded(domain, "/joint_states", 1000, 60.0), "the recorder did not record the run"
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 30.0
+        while alive := [p for p in children if Path(f"/proc/{p}").exists() and _state(p) != "Z"]:
+            assert time.monotonic() < deadline, f"processes {alive} outlived their launcher: " + ", ".join(
+                Path(f"/proc/{p}/cmdline").read_text().split("\0")[1] for p in alive
+            )
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in children:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    bag = tmp_path / "k" / "bag"
+    assert (bag / "metadata.yaml").exists(), "the recorder finalised the bag on its parent's death"
+    assert _counts_read_by_mcap(bag / "bag_0.mcap")["/joint_states"] > 100
+
+
+def _wait_for_recorded(domain: int, topic: str, count: int, timeout: float) -> bool:
+    """True once the recorder's counts status on /diagnostics says it has written ``count`` messages of ``topic``."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        node = rclpy.create_node("test_recorded_probe", context=context)
+        seen: list[int] = [0]
+
+        def on_status(msg: DiagnosticArray) -> None:
+            for status in msg.status:
+                if status.name == "bag_recorder: counts":
+                    for kv in status.values:
+                        if kv.key == f"received {topic}":
+                            seen[0] = max(seen[0], int(kv.value))
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_status, 100)
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = time.monotonic() + timeout
+        while seen[0] < count and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        node.destroy_node()
+        return seen[0] >= count
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def _state(pid: int) -> str:
+    """The process state letter from /proc (Z: a zombie, exited but not reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "gone"
 
 
 def _counts_read_by_mcap(path: Path) -> dict[str, int]:

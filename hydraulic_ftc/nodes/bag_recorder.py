@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import fcntl
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -64,6 +63,7 @@ from rclpy.signals import SignalHandlerOptions
 from hydraulic_ftc.bag.errors import BagError, RecorderError
 from hydraulic_ftc.bag.recorder import DEFAULT_EXCLUDE, BagRecorder
 from hydraulic_ftc.errors import HydraulicFtcError, ParameterError
+from hydraulic_ftc.nodes.stop import StopRequest
 
 NODE_NAME = "bag_recorder"
 STATUS_NAME = f"{NODE_NAME}: counts"
@@ -336,19 +336,13 @@ class BagRecorderNode(Node):
         return counts
 
 
-_STOP = threading.Event()
-
-
-def _request_stop(signum: int, frame: object) -> None:
-    # A flag, not an exception: an exception inside an executor callback would be swallowed by the executor.
-    _STOP.set()
+_STOP = StopRequest()
 
 
 def main(args: list[str] | None = None) -> int:
     """Entry point: record until SIGINT or SIGTERM, then finalise the bag (exit codes in the module docstring)."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _request_stop)
-    signal.signal(signal.SIGTERM, _request_stop)
+    _STOP.install()
     try:
         try:
             node = BagRecorderNode()

@@ -17,9 +17,7 @@ Clock modes:
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -37,6 +35,7 @@ from rclpy.signals import SignalHandlerOptions
 from hydraulic_ftc.config import ModelConfig, build_model
 from hydraulic_ftc.errors import HydraulicFtcError
 from hydraulic_ftc.nodes.parameters import declare
+from hydraulic_ftc.nodes.stop import StopRequest
 from hydraulic_ftc.params import COMMON, ParamSpec
 from hydraulic_ftc.timing import LoopTiming
 
@@ -250,13 +249,7 @@ def spin_deadline_loop(executor, node: GraphNode) -> None:  # type: ignore[no-un
             deadline += missed * period
 
 
-_STOP = threading.Event()
-
-
-def _request_stop(signum: int, frame: object) -> None:
-    # A flag, not an exception: an exception raised inside an executor callback
-    # would be swallowed by the executor instead of ending the spin.
-    _STOP.set()
+_STOP = StopRequest()
 
 
 def run(node_class: type[GraphNode], args: list[str] | None = None) -> int:
@@ -267,8 +260,7 @@ def run(node_class: type[GraphNode], args: list[str] | None = None) -> int:
     is deactivated, so its final diagnostics go out, and destroyed.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _request_stop)
-    signal.signal(signal.SIGTERM, _request_stop)
+    _STOP.install()
     try:
         try:
             node = node_class()
