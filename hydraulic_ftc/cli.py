@@ -305,12 +305,15 @@ def build_parser() -> argparse.ArgumentParser:
     launch = sub.add_parser(
         "launch",
         help="run the ROS 2 node graph (one process per node), record it, write a run directory",
-        description="Check feasibility, start plant_simulator, ftc_observer, ftc_controller and trajectory_generator "
-        "as separate processes on a private DDS domain, wait until every publisher and subscriber of the loop has "
-        "been discovered, activate them (the plant last), run for DURATION, then stop them cleanly with SIGINT. "
-        "Writes the same run directory as simulate, plus logs/. realtime: every node on its own 1/rate_hz deadlines "
-        "against the monotonic clock. lockstep: the plant owns /clock and advances only when the command for the "
-        "current sample has arrived, so the bag equals simulate's. Exits 1 if a node died.",
+        description="Check feasibility, start the bag_recorder node, then plant_simulator, ftc_observer, "
+        "ftc_controller and trajectory_generator, each as its own process on a private DDS domain; wait until every "
+        "publisher and subscriber of the loop has been discovered and the recorder has matched every publisher, "
+        "activate the nodes (the plant last), run for DURATION, then stop them cleanly with SIGINT, the recorder "
+        "last, so that it finalises the bag. Writes the same run directory as simulate (bag/, figures/, "
+        "summary.json with messages sent against recorded), plus logs/. realtime: every node on its own 1/rate_hz "
+        "deadlines against the monotonic clock. lockstep: the plant owns /clock and advances only when the command "
+        "for the current sample has arrived, so the bag equals simulate's. Exits 1 if a node died or the recording "
+        "failed (the bag is then recovered).",
     )
     launch.add_argument("--config", required=True, type=Path, help="ROS 2 parameters file")
     launch.add_argument(
