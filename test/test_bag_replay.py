@@ -8,6 +8,7 @@ matching or for messages with a deadline.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -425,7 +426,8 @@ def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> N
             env=_env(domain),
         )
         assert reader.stdout is not None
-        assert reader.stdout.readline().strip() == "got", "the reader got no message"
+        ready, _, _ = select.select([reader.stdout], [], [], DEADLINE_S)
+        assert ready and reader.stdout.readline().strip() == "got", "the reader got no message"
         reader.send_signal(signal.SIGSTOP)  # its DDS threads stop too: nothing more is acknowledged
         started = time.monotonic()
         out, err = replay.communicate(timeout=60)
