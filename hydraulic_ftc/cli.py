@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -351,6 +352,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rich.console import Console
 
     args = build_parser().parse_args(argv)
+    # Ctrl-C (SIGINT) always stops a command cleanly, as it does a ROS tool, even when the process was started with
+    # SIGINT ignored (a shell's background job): the launcher and the tests stop replays and launches with it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # Piped output keeps whole table rows rather than wrapping them at 80 columns.
     console = Console() if sys.stdout.isatty() else Console(width=120)
     if getattr(args, "duration", 1.0) <= 0:

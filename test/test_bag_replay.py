@@ -391,7 +391,11 @@ def test_loop_repeats_until_ctrl_c(synthetic_bag: Path) -> None:
     assert proc.returncode == 0, (out, err)
     assert "whole passes, stopped by Ctrl-C" in out, out
     stamps = [s for _, s in probe.got["/a"]]
-    assert stamps[: 3 * COUNT] == [i * PERIOD_NS for i in range(COUNT)] * 3
+    # The reader may match a moment after the first pass began (discovery is not symmetric in time): skip to the
+    # first whole pass; what follows must be whole passes, in order.
+    first = stamps.index(0)
+    assert first == 0 or stamps[:first] == [i * PERIOD_NS for i in range(COUNT - first, COUNT)], stamps[:first]
+    assert stamps[first : first + 2 * COUNT] == [i * PERIOD_NS for i in range(COUNT)] * 2
 
 
 _STOPPABLE_READER = """
