@@ -63,10 +63,16 @@ CLOCK_EDGE = ("/clock", "plant_simulator", ("trajectory_generator",))
 # A wrapper and not Popen's preexec_fn, which is not safe in a process with threads (DDS has several).
 _PARENT_DEATH_SIGINT = """
 import ctypes, os, signal, sys
-ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGINT), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+if ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGINT), 0, 0, 0) != 0:  # PR_SET_PDEATHSIG = 1
+    sys.exit(f"cannot set the parent-death signal: {os.strerror(ctypes.get_errno())}")
 if os.getppid() != int(sys.argv[1]):  # the launcher died before prctl took effect
     sys.exit(1)
-os.execvp(sys.argv[2], sys.argv[2:])
+for s in (signal.SIGINT, signal.SIGPIPE, signal.SIGXFSZ):  # Python's start-up changed them; exec keeps "ignored"
+    signal.signal(s, signal.SIG_DFL)
+try:
+    os.execvp(sys.argv[2], sys.argv[2:])
+except OSError as exc:
+    sys.exit(f"cannot run {sys.argv[2]!r}: {exc.strerror}")
 """
 
 
@@ -106,6 +112,13 @@ class NodeProcess:
         except OSError:
             return ""
         return "\n".join(text[-lines:])
+
+
+def _signal_group(proc: subprocess.Popen[bytes], signum: int) -> None:
+    try:
+        os.killpg(proc.pid, signum)  # start_new_session: the group id is the process id
+    except ProcessLookupError:
+        pass  # exited (and reaped) meanwhile
 
 
 def _executable(name: str) -> str:
@@ -209,7 +222,7 @@ class GraphLauncher:
         log_path = logs / f"{name}.log"
         with log_path.open("wb") as out:
             proc = subprocess.Popen(
-                [sys.executable, "-c", _PARENT_DEATH_SIGINT, str(os.getpid()), *command],
+                [sys.executable, "-I", "-S", "-c", _PARENT_DEATH_SIGINT, str(os.getpid()), *command],
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 env=self._env(),
@@ -236,17 +249,21 @@ class GraphLauncher:
             raise LaunchError(f"node '{p.name}' exited with code {p.proc.returncode}; its last output:\n{p.tail()}")
 
     def stop_processes(self, timeout: float = 5.0) -> list[str]:
-        """SIGINT every node, wait, SIGKILL what is left; returns the names that had to be killed."""
+        """SIGINT every node's process group, wait, SIGKILL what is left; returns the names that had to be killed.
+
+        The group, not the process: a replacement started through a wrapper (``bash -c``, ``ros2 run``) runs its
+        node as a child, and each process was started in a session, hence a group, of its own.
+        """
         for p in self.procs.values():
             if p.proc.poll() is None:
-                p.proc.send_signal(signal.SIGINT)
+                _signal_group(p.proc, signal.SIGINT)
         killed = []
         deadline = time.monotonic() + timeout
         for p in self.procs.values():
             try:
                 p.proc.wait(max(deadline - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
-                p.proc.kill()
+                _signal_group(p.proc, signal.SIGKILL)
                 p.proc.wait()
                 killed.append(p.name)
         return killed

@@ -1,6 +1,6 @@
 """``hydraulic-ftc bag replay``: exact reproduction of a lockstep run, timing, topic filter, QoS, errors.
 
-Domains 110-119 belong to this file (each DDS test takes its own, localhost-only
+Domains 110-129 belong to this file (each DDS test takes its own, localhost-only
 discovery from conftest). Nothing sleeps a fixed time: every wait polls for DDS
 matching or for messages with a deadline.
 """
@@ -44,7 +44,7 @@ CONFIG = ROOT / "config" / "default.yaml"
 BIN = Path(sys.executable).parent
 DEADLINE_S = 30.0
 LAUNCH_DOMAIN, REPLAY_DOMAIN = 110, 111
-_DOMAINS = iter(range(112, 120))
+_DOMAINS = iter(range(112, 130))
 
 SENSORS = ("/clock", "/joint_states", "/chamber_pressures", "/reference")
 OUTPUTS = ("/observer/joint_states", "/valve_command", "/ftc_controller/state")
@@ -432,7 +432,9 @@ def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> N
         assert reader.stdout is not None
         ready, _, _ = select.select([reader.stdout], [], [], DEADLINE_S)
         assert ready and reader.stdout.readline().strip() == "got", "the reader got no message"
-        reader.send_signal(signal.SIGSTOP)  # its DDS threads stop too: nothing more is acknowledged
+        # Its DDS threads stop too: nothing more is acknowledged, and the writer keeps it matched for the
+        # liveliness lease (Fast DDS: 20 s), longer than the replay's 2.5 s and its 5 s wait.
+        reader.send_signal(signal.SIGSTOP)
         started = time.monotonic()
         out, err = replay.communicate(timeout=60)
         waited = time.monotonic() - started
@@ -442,6 +444,7 @@ def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> N
         reader.wait()
         if replay is not None and replay.poll() is None:
             replay.kill()
+            replay.communicate()
     assert replay.returncode == 0, out + err
     assert "not every reliable reader acknowledged" in out and "/a" in out.split("acknowledged")[-1], out
     assert waited >= 5.0, f"the replay gave up on the acknowledgements after {waited:.1f} s, not 5 s"

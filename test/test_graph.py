@@ -330,9 +330,7 @@ def test_a_killed_launcher_takes_its_nodes_down_and_the_bag_is_finalised(tmp_pat
         proc.wait()
         deadline = time.monotonic() + 30.0
         while alive := [p for p in children if Path(f"/proc/{p}").exists() and _state(p) != "Z"]:
-            assert time.monotonic() < deadline, f"processes {alive} outlived their launcher: " + ", ".join(
-                Path(f"/proc/{p}/cmdline").read_text().split("\0")[1] for p in alive
-            )
+            assert time.monotonic() < deadline, f"processes {alive} outlived their launcher"
             time.sleep(0.05)
     finally:
         if proc.poll() is None:

@@ -286,7 +286,9 @@ class BagBuilder:
         self.writer.close()
 
 
-def live_bag(path: Path, storage: StoragePlugin = StoragePlugin.MCAP, compression: bool = False, skip=()) -> None:
+def live_bag(
+    path: Path, storage: StoragePlugin = StoragePlugin.MCAP, compression: bool = False, skip=(), status: bool = True
+) -> None:
     """Six realtime samples: channels reordered, the reference on its own clock, messages missing.
 
     Sample 3 has no observer estimate, sample 4 no valve command and controller state and
@@ -330,8 +332,10 @@ def live_bag(path: Path, storage: StoragePlugin = StoragePlugin.MCAP, compressio
             labels = [f"{j}/{qty}" for j in rev for qty in ("xs", "v", "xi", "e2", "e1")]
             qtys = ("xs_req", "v", "xi", "e2", "e1")
             values = [sample_value(qty, j, k) for j in (1, 0) for qty in qtys]
-            status = 2.0 if k == 1 else 0.0  # sample 1: the law gave the safe output
-            b.js("/ftc_controller/state", stamp, [*labels, "joint2/status", "joint1/status"], [*values, status, status])
+            code = 2.0 if k == 1 else 0.0  # sample 1: the law gave the safe output
+            if status:
+                labels, values = [*labels, "joint2/status", "joint1/status"], [*values, code, code]
+            b.js("/ftc_controller/state", stamp, labels, values)
     b.close()
 
 
@@ -383,6 +387,13 @@ def test_a_realtime_bag_is_aligned_on_the_sample_stamps(
     assert_array_equal(got.ctrl_status, [0, 2, 0, 0, NO_COMMAND, 0])
     assert_array_equal(got.plant_status, np.zeros(6))
     assert got.n_ok == 5  # sample 5 has no ground truth
+
+
+def test_a_bag_recorded_before_the_status_channel_reads_as_ok(default_config: Config, tmp_path: Path) -> None:
+    live_bag(tmp_path / "bag", status=False)
+    got = read_run_bag(tmp_path / "bag", default_config)
+    assert_array_equal(got.ctrl_status, [0, 0, 0, 0, NO_COMMAND, 0])
+    assert_array_equal(got.ctrl, expected_live()["ctrl"])
 
 
 @pytest.mark.parametrize("with_reference", [True, False])

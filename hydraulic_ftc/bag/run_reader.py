@@ -39,8 +39,9 @@ falling back to the generic one:
   used, else each message is deserialized by rosbags.
 
 Status codes: ``ctrl_status`` is the law's status from ``/ftc_controller/state``
-for a sample with a valve command and :data:`NO_COMMAND` for one without. The
-bag holds no plant status: ``plant_status`` is 0. ``n_ok`` is the number of samples before the
+for a sample with a valve command (0 in a bag recorded before the state carried
+it) and :data:`NO_COMMAND` for one without. The bag holds no plant status:
+``plant_status`` is 0. ``n_ok`` is the number of samples before the
 first one whose ground truth (angles, velocities, torques) is missing or not finite.
 """
 
@@ -449,8 +450,14 @@ def trace_from_topics(decoded: dict[str, JointStates], cfg: Config) -> Trace:
         [exact(topics.OBSERVER_STATES, "position", joints), exact(topics.OBSERVER_STATES, "velocity", joints)]
     )
     u = exact(topics.VALVE_COMMAND, "position", _labels(topics.VALVE_COMMAND, joints))
-    internals = exact(topics.CONTROLLER_STATE, "position", _labels(topics.CONTROLLER_STATE, joints))
-    e1, e2, xi, v, xs_req, law_status = (internals[:, i * n : (i + 1) * n] for i in range(6))
+    state_labels = _labels(topics.CONTROLLER_STATE, joints)
+    status_labels = state_labels[-n:] if n else []
+    cs = decoded[topics.CONTROLLER_STATE.name]
+    if len(cs) and not set(status_labels) <= set(cs.names):
+        state_labels = state_labels[:-n]  # recorded before the state carried the law's status: counted as ok
+    internals = exact(topics.CONTROLLER_STATE, "position", state_labels)
+    e1, e2, xi, v, xs_req = (internals[:, i * n : (i + 1) * n] for i in range(5))
+    law_status = internals[:, 5 * n : 6 * n] if internals.shape[1] == 6 * n else np.zeros((N, n))
     ctrl = np.stack([u, xs_req, e1, e2, xi, v], axis=1)
     ref = decoded[topics.REFERENCE.name]
     refs = _as_of(

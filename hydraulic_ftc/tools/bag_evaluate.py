@@ -293,8 +293,9 @@ def print_evaluation(
         console.print(f"compared on {dev.samples} samples with a command in both")
     if len(before.get("faults", [])) != len(after.get("faults", [])):
         console.print(
-            "note: a bag holds no controller status codes, so the bag's metrics count every recorded command as ok; "
-            "the re-run's faults are ftc_law's own statuses"
+            "note: the recording and the re-run differ in their safe-output events: the re-run's are ftc_law's "
+            "statuses on the recorded measurements (a bag recorded before /ftc_controller/state carried the status "
+            "counts every command as ok)"
         )
     what = ", ".join(f"{node}.{k}={v!r}" for node, values in overrides.items() for k, v in values.items())
     console.print(f"parameters: {escape(what) if what else 'as recorded'}; re-run loop {result.seconds:.2f} s")
