@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from cdr_cases import EDGE_STAMPS, EDGE_VALUES, LAYOUTS
 from mcap.reader import make_reader
 from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import StreamReader
@@ -229,39 +230,7 @@ def test_joint_count_mismatch_is_refused(run: tuple, tmp_path: Path) -> None:
 
 # CDR: the templated serialization must equal rosbags' serialize_cdr byte for byte.
 
-EDGE_STAMPS = np.array([0, 1, 999_999_999, 10**9, 10**9 + 1, 123_456_789_012, (2**31 - 1) * 10**9 + 999_999_999])
-EDGE_VALUES = np.array(
-    [
-        0.0,
-        -0.0,
-        1.0,
-        -1.5,
-        np.pi,
-        5e-324,
-        2.2250738585072014e-308,
-        1.7976931348623157e308,
-        -1.7976931348623157e308,
-        np.inf,
-        -np.inf,
-        np.nan,
-        1e-300,
-        -7.25e12,
-    ]
-)
-
-
-@pytest.mark.parametrize(
-    ("names", "lengths"),
-    [
-        (["joint1", "joint2"], (2, 0, 0)),
-        (["joint1", "joint2"], (2, 2, 2)),
-        (["joint1", "joint2"], (2, 2, 0)),
-        (["a", "bc", "def", "ghij", "klmno"], (5, 0, 3)),  # every string padding length
-        (["gelenk/ü", "関節/P1", ""], (0, 3, 1)),  # multi-byte UTF-8, an empty name
-        ([], (0, 0, 0)),
-        ([f"j{i}/xs" for i in range(7)], (7, 7, 7)),
-    ],
-)
+@pytest.mark.parametrize(("names", "lengths"), LAYOUTS)
 def test_templated_cdr_equals_rosbags(names: list[str], lengths: tuple[int, int, int]) -> None:
     ts = typestore()
     layout = JointStateLayout(ts, names, lengths)

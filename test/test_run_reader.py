@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cdr_cases import EDGE_STAMPS, EDGE_VALUES, LAYOUTS
 from numpy.testing import assert_array_equal
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 
@@ -135,11 +136,7 @@ def test_reading_is_fast(run: tuple) -> None:
 
 # -- the in-place decoder equals rosbags' deserializer ----------------------------
 
-EDGE_STAMPS = np.array([0, 1, 999_999_999, 10**9, 10**9 + 1, 123_456_789_012, (2**31 - 1) * 10**9 + 999_999_999])
-EDGE_STAMPS = np.concatenate([EDGE_STAMPS, -EDGE_STAMPS[1:5]])  # negative seconds are valid Time too
-EDGE_VALUES = np.array(
-    [0.0, -0.0, 1.0, -1.5, np.pi, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, np.inf, -np.inf, np.nan]
-)
+STAMPS = np.concatenate([EDGE_STAMPS, -EDGE_STAMPS[1:5]])  # negative seconds are valid Time too
 # A NaN with a payload: the decoder must keep every bit, not just "some NaN".
 ODD_NAN = np.frombuffer(b"\x01\x00\x00\x00\x00\x00\xf8\x7f", "<f8")[0]
 
@@ -161,23 +158,12 @@ def assert_decoded_like_rosbags(got: run_reader.JointStates, msgs: list) -> None
         assert_array_equal(have.view(np.uint64), want.view(np.uint64), err_msg=field)  # bit for bit
 
 
-@pytest.mark.parametrize(
-    ("names", "lengths"),
-    [
-        (["joint1", "joint2"], (2, 0, 0)),
-        (["joint1", "joint2"], (2, 2, 2)),
-        (["joint1", "joint2"], (2, 2, 0)),
-        (["a", "bc", "def", "ghij", "klmno"], (5, 0, 3)),  # every string padding length
-        (["gelenk/ü", "関節/P1", ""], (0, 3, 1)),  # multi-byte UTF-8, an empty name
-        ([], (0, 0, 0)),
-        ([f"j{i}/xs" for i in range(7)], (7, 7, 7)),
-    ],
-)
+@pytest.mark.parametrize(("names", "lengths"), LAYOUTS)
 def test_in_place_decoding_equals_rosbags(names: list[str], lengths: tuple[int, int, int]) -> None:
     ts = typestore()
     Header, Time, JointState = (ts.types[t] for t in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time", JS))
     rng = np.random.default_rng(11)
-    m = len(EDGE_STAMPS)
+    m = len(STAMPS)
     arrays = []
     for length in lengths:
         values = rng.standard_normal((m, length)) * 10.0 ** rng.integers(-300, 300, (m, length))
@@ -185,7 +171,7 @@ def test_in_place_decoding_equals_rosbags(names: list[str], lengths: tuple[int, 
         values[pick] = rng.choice(np.append(EDGE_VALUES, ODD_NAN), pick.sum())
         arrays.append(values)
     payloads = []
-    for i, stamp in enumerate(EDGE_STAMPS):
+    for i, stamp in enumerate(STAMPS):
         sec, nanosec = divmod(int(stamp), 10**9)
         msg = JointState(Header(Time(sec, nanosec), ""), names, *(a[i] for a in arrays))
         payloads.append(bytes(ts.serialize_cdr(msg, JS)))
