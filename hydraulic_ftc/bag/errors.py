@@ -25,6 +25,10 @@ class RecorderError(BagError):
     """
 
 
+class MessageTypeError(BagError):
+    """A message type name that is malformed or whose Python class is not installed."""
+
+
 class RunBagError(BagError):
     """A bag cannot be read back as a run: its content does not fit the topic table or the configuration."""
 

@@ -42,7 +42,6 @@ Limits worth knowing:
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import os
 import re
@@ -69,8 +68,9 @@ from rosbags.rosbag2 import StoragePlugin, WriterError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from hydraulic_ftc.bag.errors import BagError, BagExistsError, RecorderError
+from hydraulic_ftc.bag.errors import BagError, BagExistsError, MessageTypeError, RecorderError
 from hydraulic_ftc.bag.mcap_bulk import CHUNK_SIZE, BulkMcapStorage, BulkWriter, name_as_rosbag2
+from hydraulic_ftc.bag.msgtypes import message_class
 from hydraulic_ftc.bag.qos import common_policies
 
 BAG_VERSION = 9
@@ -237,29 +237,6 @@ class _RecorderWriter(BulkWriter):
 
 class _UnrecordableError(Exception):
     """A topic that cannot be recorded for good; the message says why."""
-
-
-def message_class(msgtype: str) -> type:
-    """The Python message class of ``msgtype`` (``"sensor_msgs/msg/JointState"``).
-
-    ``rosidl_runtime_py.utilities.get_message`` when installed, else an import of ``pkg.msg``.
-    """
-    try:
-        from rosidl_runtime_py.utilities import get_message
-    except ImportError:
-        pass
-    else:
-        try:
-            return get_message(msgtype)
-        except (AttributeError, ModuleNotFoundError, ValueError) as exc:
-            raise _UnrecordableError(f"message type {msgtype} cannot be imported: {exc}") from exc
-    parts = msgtype.split("/")
-    if len(parts) != 3 or not all(parts):
-        raise _UnrecordableError(f"message type {msgtype!r} is not of the form pkg/msg/Name")
-    try:
-        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
-    except (ImportError, AttributeError) as exc:
-        raise _UnrecordableError(f"message type {msgtype} cannot be imported: {exc}") from exc
 
 
 @dataclass
@@ -539,7 +516,10 @@ class BagRecorder:
         ts = typestore()
         if msgtype not in ts.fielddefs:
             raise _UnrecordableError(f"type {msgtype} is not in the ROS 2 Jazzy typestore the bag's schemas come from")
-        cls = message_class(msgtype)
+        try:
+            cls = message_class(msgtype)
+        except MessageTypeError as exc:
+            raise _UnrecordableError(str(exc)) from exc
         rihs01 = ts.hash_rihs01(msgtype)
         hashes = {str(o.topic_type_hash) for o in offers if o.topic_type_hash.version > 0}
         if hashes - {rihs01}:

@@ -67,7 +67,6 @@ Limits worth knowing:
 
 from __future__ import annotations
 
-import importlib
 import math
 import struct
 import time
@@ -76,7 +75,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from hydraulic_ftc.bag.errors import BagError, MissingTopicError, NotABagError
+from hydraulic_ftc.bag.errors import BagError, MessageTypeError, MissingTopicError, NotABagError
+from hydraulic_ftc.bag.msgtypes import message_class
 from hydraulic_ftc.bag.qos import common_policies
 
 CLOCK_TOPIC = "/clock"
@@ -157,32 +157,11 @@ def clock_bytes(ns: int) -> bytes:
     return _CDR_LE + _STAMP_LE.pack(sec, nsec)
 
 
-def message_class(msgtype: str) -> type:
-    """The installed Python class of ``msgtype`` (``"sensor_msgs/msg/JointState"``).
-
-    ``rosidl_runtime_py.utilities.get_message`` when installed, else an import of ``pkg.msg``.
-
-    Raises
-    ------
-    ReplayError
-        The type is not installed.
-    """
+def _message_class(msgtype: str) -> type:
     try:
-        from rosidl_runtime_py.utilities import get_message
-    except ImportError:
-        get_message = None
-    if get_message is not None:
-        try:
-            return get_message(msgtype)
-        except (AttributeError, ModuleNotFoundError, ValueError) as exc:
-            raise ReplayError(f"message type {msgtype} is not installed: {exc}") from exc
-    parts = msgtype.split("/")
-    if len(parts) != 3 or not all(parts):
-        raise ReplayError(f"message type {msgtype!r} is not of the form pkg/msg/Name")
-    try:
-        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
-    except (ImportError, AttributeError) as exc:
-        raise ReplayError(f"message type {msgtype} is not installed ({exc})") from exc
+        return message_class(msgtype)
+    except MessageTypeError as exc:
+        raise ReplayError(str(exc)) from exc
 
 
 # -- QoS -----------------------------------------------------------------------
@@ -506,7 +485,7 @@ class BagReplay:
             node = rclpy.create_node(self.node_name, context=context, start_parameter_services=False)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(node)
-            pubs = {p.topic: node.create_publisher(message_class(p.msgtype), p.topic, p.qos) for p in self.plan}
+            pubs = {p.topic: node.create_publisher(_message_class(p.msgtype), p.topic, p.qos) for p in self.plan}
             self._answered = -1
             step_sub = self._subscribe_step(node, executor) if self.step_topic is not None else None
             started = time.monotonic()
@@ -540,7 +519,7 @@ class BagReplay:
             reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.VOLATILE,
         )
-        return node.create_subscription(message_class(msgtype), self.step_topic, on_answer, qos, raw=True)
+        return node.create_subscription(_message_class(msgtype), self.step_topic, on_answer, qos, raw=True)
 
     def _discover_type(self, node: Any, executor: Any, topic: str) -> str:
         """The type of ``topic`` as the graph shows it (the bag does not hold it)."""
