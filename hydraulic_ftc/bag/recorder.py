@@ -235,6 +235,19 @@ class _RecorderWriter(BulkWriter):
 # -- recorder ----------------------------------------------------------------
 
 
+def _write_received(
+    writer: _RecorderWriter, connection: Connection, log_time: int, data: bytes, info: dict[str, Any]
+) -> None:
+    """Write one received message: log time = receive time, publish time and sequence from the DDS sample info."""
+    writer.write_stamped(
+        connection,
+        log_time,
+        info.get("source_timestamp") or log_time,
+        (info.get("publication_sequence_number") or 0) & 0xFFFFFFFF,
+        data,
+    )
+
+
 class _UnrecordableError(Exception):
     """A topic that cannot be recorded for good; the message says why."""
 
@@ -586,15 +599,8 @@ class BagRecorder:
                 writer = self._writer
                 if writer is None:  # closed, or writing failed
                     return
-                log_time = clock.now().nanoseconds
                 try:
-                    writer.write_stamped(
-                        connection,
-                        log_time,
-                        info.get("source_timestamp") or log_time,
-                        (info.get("publication_sequence_number") or 0) & 0xFFFFFFFF,
-                        data,
-                    )
+                    _write_received(writer, connection, clock.now().nanoseconds, data, info)
                     counts[topic] += 1
                     self._drain(writer)
                 except OSError as exc:  # a chunk reached the file and the disk refused it
@@ -620,14 +626,7 @@ class BagRecorder:
                         if taken is None:
                             break
                         data, info = taken
-                        log_time = now().nanoseconds
-                        writer.write_stamped(
-                            connection,
-                            log_time,
-                            info.get("source_timestamp") or log_time,
-                            (info.get("publication_sequence_number") or 0) & 0xFFFFFFFF,
-                            data,
-                        )
+                        _write_received(writer, connection, now().nanoseconds, data, info)
                         written += 1
             except InvalidHandle:
                 pass
