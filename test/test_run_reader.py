@@ -107,7 +107,7 @@ def test_fast_paths_are_taken(run: tuple, monkeypatch: pytest.MonkeyPatch) -> No
     def refuse(*_: object) -> None:
         raise AssertionError("fell back to rosbags' generic path")
 
-    monkeypatch.setattr(run_reader, "_read_generic", refuse)
+    monkeypatch.setattr(run_reader, "read_generic", refuse)
     monkeypatch.setattr(run_reader, "_decode_each", refuse)
     assert set(read_topics(run_dir / "bag")) == {t.name for t in topics.RUN_TOPICS}
 
@@ -364,7 +364,7 @@ def test_a_realtime_bag_is_aligned_on_the_sample_stamps(
         def refuse(*_: object) -> None:
             raise AssertionError("fell back to rosbags' iterator")
 
-        monkeypatch.setattr(run_reader, "_read_generic", refuse)
+        monkeypatch.setattr(run_reader, "read_generic", refuse)
     got = read_run_bag(tmp_path / "bag", default_config)
     assert_array_equal(got.stamps_ns, SAMPLE_NS - SAMPLE_NS[0])
     assert_array_equal(got.t, (SAMPLE_NS - SAMPLE_NS[0]) / 1e9)

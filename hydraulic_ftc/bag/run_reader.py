@@ -295,7 +295,7 @@ def _gather(chunk: IndexedChunk, offsets: NDArray[np.int64], channel: int) -> ND
     return [records[o : o + s].tobytes() for o, s in zip(heads.start, sizes, strict=True)]
 
 
-def _read_mcap_indexed(files: list[Path], wanted: set[str]) -> dict[str, _Raw] | None:
+def read_mcap_indexed(files: list[Path], wanted: set[str]) -> dict[str, _Raw] | None:
     """The wanted topics' messages by the MCAP indexes, or None when a file cannot be read this way."""
     raw = {name: _Raw() for name in wanted}
     for file in files:
@@ -343,7 +343,7 @@ def _read_chunk(f: BinaryIO, ci: ChunkIndex, channels: dict[int, str], counts: d
     return True
 
 
-def _read_generic(reader: Reader, wanted: set[str]) -> dict[str, _Raw]:
+def read_generic(reader: Reader, wanted: set[str]) -> dict[str, _Raw]:
     """The wanted topics' messages through rosbags' iterator (any storage, any compression)."""
     logs: dict[str, list[int]] = {name: [] for name in wanted}
     payloads: dict[str, list[bytes]] = {name: [] for name in wanted}
@@ -379,9 +379,9 @@ def read_topics(path: Path) -> dict[str, JointStates]:
         with Reader(path) as reader:
             _check_topics(path, reader)
             files = _mcap_files(path, reader)
-            raw = None if files is None else _read_mcap_indexed(files, wanted)
+            raw = None if files is None else read_mcap_indexed(files, wanted)
             if raw is None:
-                raw = _read_generic(reader, wanted)
+                raw = read_generic(reader, wanted)
     except ReaderError as exc:
         raise RunBagError(f"cannot read bag '{path}': {exc}") from exc
     return {name: raw[name].decoded(name) for name in sorted(wanted)}
@@ -390,7 +390,7 @@ def read_topics(path: Path) -> dict[str, JointStates]:
 # -- the trace ------------------------------------------------------------------
 
 
-def _latest_per_stamp(js: JointStates) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+def latest_per_stamp(js: JointStates) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
     """Sorted unique stamps and, for each, the row of the last message logged with it."""
     order = np.lexsort((np.arange(len(js)), js.log_ns, js.stamps_ns))
     stamps = js.stamps_ns[order]
@@ -399,24 +399,24 @@ def _latest_per_stamp(js: JointStates) -> tuple[NDArray[np.int64], NDArray[np.in
     return stamps[last], order[last]
 
 
-def _exact(samples: NDArray[np.int64], js: JointStates, values: Array) -> Array:
+def at_stamps(samples: NDArray[np.int64], js: JointStates, values: Array) -> Array:
     """Rows of ``values`` whose stamp equals each sample stamp; NaN where there is none."""
     out = np.full((samples.shape[0], values.shape[1]), np.nan)
     if not len(js):
         return out
-    stamps, rows = _latest_per_stamp(js)
+    stamps, rows = latest_per_stamp(js)
     i = np.minimum(np.searchsorted(stamps, samples), stamps.shape[0] - 1)
     hit = stamps[i] == samples
     out[hit] = values[rows[i[hit]]]
     return out
 
 
-def _as_of(samples: NDArray[np.int64], js: JointStates, values: Array) -> Array:
+def as_of(samples: NDArray[np.int64], js: JointStates, values: Array) -> Array:
     """For each sample stamp, the row of the latest message stamped at or before it; NaN before the first."""
     out = np.full((samples.shape[0], values.shape[1]), np.nan)
     if not len(js):
         return out
-    stamps, rows = _latest_per_stamp(js)
+    stamps, rows = latest_per_stamp(js)
     i = np.searchsorted(stamps, samples, side="right") - 1
     ok = i >= 0
     out[ok] = values[rows[i[ok]]]
@@ -433,12 +433,12 @@ def trace_from_topics(decoded: dict[str, JointStates], cfg: Config) -> Trace:
     n = len(joints)
     js = decoded[topics.JOINT_STATES.name]
     js.columns(topics.JOINT_STATES.name, "position", joints)  # the joint names must match
-    samples, _ = _latest_per_stamp(js)
+    samples, _ = latest_per_stamp(js)
     N = samples.shape[0]
 
     def exact(topic: topics.Topic, fieldname: str, labels: Sequence[str]) -> Array:
         d = decoded[topic.name]
-        return _exact(samples, d, d.columns(topic.name, fieldname, labels))
+        return at_stamps(samples, d, d.columns(topic.name, fieldname, labels))
 
     q = exact(topics.GROUND_TRUTH, "position", joints)
     qd = exact(topics.GROUND_TRUTH, "velocity", joints)
@@ -460,7 +460,7 @@ def trace_from_topics(decoded: dict[str, JointStates], cfg: Config) -> Trace:
     law_status = internals[:, 5 * n : 6 * n] if internals.shape[1] == 6 * n else np.zeros((N, n))
     ctrl = np.stack([u, xs_req, e1, e2, xi, v], axis=1)
     ref = decoded[topics.REFERENCE.name]
-    refs = _as_of(
+    refs = as_of(
         samples, ref, ref.columns(topics.REFERENCE.name, "position", _labels(topics.REFERENCE, joints))
     ).reshape(N, len(topics.REFERENCE.quantities), n)
 

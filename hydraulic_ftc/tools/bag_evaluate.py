@@ -119,13 +119,13 @@ def measurements(decoded: dict, cfg: Config) -> Measurements:
     joints = tuple(cfg.model.arm.joint_names)
     n = len(joints)
     js = decoded[topics.JOINT_STATES.name]
-    samples, rows = rr._latest_per_stamp(js)
+    samples, rows = rr.latest_per_stamp(js)
     q = js.columns(topics.JOINT_STATES.name, "position", joints)[rows]
     cp = decoded[topics.CHAMBER_PRESSURES.name]
     labels = topics.CHAMBER_PRESSURES.channels(joints)
-    P = rr._exact(samples, cp, cp.columns(topics.CHAMBER_PRESSURES.name, "position", labels))
+    P = rr.at_stamps(samples, cp, cp.columns(topics.CHAMBER_PRESSURES.name, "position", labels))
     ref = decoded[topics.REFERENCE.name]
-    refs = rr._as_of(
+    refs = rr.as_of(
         samples, ref, ref.columns(topics.REFERENCE.name, "position", topics.REFERENCE.channels(joints))
     ).reshape(samples.shape[0], len(topics.REFERENCE.quantities), n)
     y = np.ascontiguousarray(np.stack([q, P[:, :n], P[:, n:]], axis=1))

@@ -60,15 +60,6 @@ def _unit(topic: str, fieldname: str, label: str) -> str:
     return _FIELD_UNITS.get(topic, {}).get(fieldname, "")
 
 
-def _latest_per_stamp(js: JointStates) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
-    """Sorted distinct stamps and, for each, the row of the last message logged with it."""
-    order = np.lexsort((np.arange(len(js)), js.log_ns, js.stamps_ns))
-    stamps = js.stamps_ns[order]
-    last = np.ones(stamps.shape[0], bool)
-    last[:-1] = stamps[1:] != stamps[:-1]
-    return stamps[last], order[last]
-
-
 def default_topics(types: dict[str, set[str]]) -> list[str]:
     """Every JointState topic of the bag: the graph's in topic-table order, then the others by name."""
     known = [t.name for t in topics.RUN_TOPICS if types.get(t.name) == {topics.JOINT_STATE}]
@@ -86,7 +77,9 @@ def aligned_table(decoded: dict[str, JointStates]) -> tuple[NDArray[np.int64], l
     values : (R, C) float64, NaN where a topic has no message at the stamp
     dropped : per topic, messages left out because a later one had the same stamp
     """
-    per_topic = {name: _latest_per_stamp(js) for name, js in decoded.items()}
+    from hydraulic_ftc.bag.run_reader import latest_per_stamp
+
+    per_topic = {name: latest_per_stamp(js) for name, js in decoded.items()}
     stamps = np.unique(np.concatenate([s for s, _ in per_topic.values()])) if per_topic else np.empty(0, np.int64)
     columns: list[str] = []
     labels: list[str] = []

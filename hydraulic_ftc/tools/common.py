@@ -460,12 +460,12 @@ def read_joint_state_topics(bag: Path, wanted: list[str]) -> dict[str, JointStat
         if info.get("storage_identifier") == "mcap" and not compressed:
             files = [bag / PurePath(p).name for p in info.get("relative_file_paths", [])]
             if files and all(f.is_file() for f in files):
-                raw = rr._read_mcap_indexed(files, set(wanted))
+                raw = rr.read_mcap_indexed(files, set(wanted))
         if raw is None:
             from rosbags.rosbag2 import Reader
 
             with Reader(bag) as reader:
-                raw = rr._read_generic(reader, set(wanted))
+                raw = rr.read_generic(reader, set(wanted))
         return {name: raw[name].decoded(name) for name in wanted}
 
 
