@@ -21,12 +21,12 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from dds_helpers import DEADLINE_S, isolated_env, wait_for
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -44,7 +44,6 @@ from hydraulic_ftc.bag.recover import recover  # noqa: E402
 BIN = Path(sys.executable).parent
 JS = "sensor_msgs/msg/JointState"
 TOPICS = ("/det/a", "/det/b")
-DEADLINE_S = 30.0
 
 PUBLISHER = r"""
 import sys, time
@@ -85,19 +84,6 @@ for p in pubs:
 print("done", flush=True)
 sys.stdin.read()  # keep the writers (and their history) until the test is finished with them
 """
-
-
-def wait_for(what: str, done: Callable[[], bool], timeout: float = DEADLINE_S) -> None:
-    """Poll ``done`` until it holds; fail the test after ``timeout`` [s]."""
-    deadline = time.monotonic() + timeout
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
-
-
-def _env(domain: int) -> dict[str, str]:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
 
 
 class Lines:
@@ -153,7 +139,7 @@ class Lines:
 
 
 def publisher(domain: int, n: int) -> Lines:
-    return Lines([sys.executable, "-c", PUBLISHER, str(n), *TOPICS], _env(domain), stdin=True)
+    return Lines([sys.executable, "-c", PUBLISHER, str(n), *TOPICS], isolated_env(domain), stdin=True)
 
 
 def recorder(domain: int, bag: Path, *params: str) -> Lines:
@@ -163,7 +149,7 @@ def recorder(domain: int, bag: Path, *params: str) -> Lines:
         cmd += ["-p", f"topics:=[{', '.join(TOPICS)}]"]
     for p in params:
         cmd += ["-p", p]
-    return Lines(cmd, _env(domain))
+    return Lines(cmd, isolated_env(domain))
 
 
 class StatusListener:
@@ -377,7 +363,7 @@ def test_sigkill_then_recover_gives_exactly_the_messages_published_up_to_a_secon
 
 
 def test_recorder_node_refuses_bad_parameters_and_an_existing_bag(tmp_path: Path) -> None:
-    env = _env(133)
+    env = isolated_env(133)
 
     def run(*params: str) -> subprocess.CompletedProcess[str]:
         cmd = [str(BIN / "bag_recorder"), "--ros-args"]

@@ -7,7 +7,6 @@ matching or for messages with a deadline.
 
 from __future__ import annotations
 
-import os
 import select
 import signal
 import subprocess
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dds_helpers import DEADLINE_S, isolated_env, wait_for
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -42,7 +42,6 @@ from hydraulic_ftc.bag.replay import (  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "default.yaml"
 BIN = Path(sys.executable).parent
-DEADLINE_S = 30.0
 LAUNCH_DOMAIN, REPLAY_DOMAIN = 110, 111
 _DOMAINS = iter(range(112, 130))
 
@@ -50,29 +49,14 @@ SENSORS = ("/clock", "/joint_states", "/chamber_pressures", "/reference")
 OUTPUTS = ("/observer/joint_states", "/valve_command", "/ftc_controller/state")
 
 
-def _env(domain: int) -> dict[str, str]:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-
-
 def _replay_cli(*args: str, domain: int, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [str(BIN / "hydraulic-ftc"), "bag", "replay", *args],
         capture_output=True,
         text=True,
-        env=_env(domain),
+        env=isolated_env(domain),
         timeout=timeout,
     )
-
-
-def wait_for(what: str, done: Callable[[], bool], timeout: float = DEADLINE_S, alive: Callable[[], str] = str) -> None:
-    """Poll ``done`` until it holds; fail after ``timeout`` [s] (or when ``alive()`` names a dead process)."""
-    deadline = time.monotonic() + timeout
-    while not done():
-        if dead := alive():
-            pytest.fail(f"{dead} while waiting for {what}")
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
 
 
 @contextmanager
@@ -130,7 +114,7 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
         ],
         capture_output=True,
         text=True,
-        env=_env(LAUNCH_DOMAIN),
+        env=isolated_env(LAUNCH_DOMAIN),
         timeout=240,
     )
     assert run.returncode == 0, run.stdout + run.stderr
@@ -153,7 +137,7 @@ def test_replaying_sensors_into_fresh_observer_and_controller_reproduces_the_run
                 ],
                 stdout=out,
                 stderr=subprocess.STDOUT,
-                env=_env(REPLAY_DOMAIN),
+                env=isolated_env(REPLAY_DOMAIN),
             )
 
     def dead() -> str:
@@ -352,7 +336,7 @@ def test_recorded_qos_is_offered(synthetic_bag: Path) -> None:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env=_env(domain),
+            env=isolated_env(domain),
         )
         try:
             wait_for("the replay's publishers", lambda: all(node.count_publishers(t) for t in ("/a", "/b", "/clock")))
@@ -381,7 +365,7 @@ def test_loop_repeats_until_ctrl_c(synthetic_bag: Path) -> None:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env=_env(domain),
+            env=isolated_env(domain),
         )
         try:
             wait_for("three passes", lambda: len(probe.got["/a"]) >= 3 * COUNT, timeout=20.0)
@@ -414,7 +398,7 @@ def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> N
     """The replay waits for reliable readers' acknowledgements before it exits, and names what was not acked."""
     domain = next(_DOMAINS)
     reader = subprocess.Popen(
-        [sys.executable, "-c", _STOPPABLE_READER], stdout=subprocess.PIPE, text=True, env=_env(domain)
+        [sys.executable, "-c", _STOPPABLE_READER], stdout=subprocess.PIPE, text=True, env=isolated_env(domain)
     )
     replay = None
     try:
@@ -427,7 +411,7 @@ def test_a_reader_that_stops_acknowledging_is_reported(synthetic_bag: Path) -> N
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env=_env(domain),
+            env=isolated_env(domain),
         )
         assert reader.stdout is not None
         ready, _, _ = select.select([reader.stdout], [], [], DEADLINE_S)

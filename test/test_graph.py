@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from dds_helpers import isolated_env
 
 from hydraulic_ftc.bag.run_reader import read_run_dir
 from hydraulic_ftc.config import load_config
@@ -29,15 +30,9 @@ DRIVER = Path(__file__).resolve().parent / "drivers" / "simple_arm_driver.py"
 _DOMAINS = iter(range(200, 230))
 
 
-def _env(domain: int) -> dict[str, str]:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
 def _cli(*args: str, domain: int, timeout: float = 180.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [str(BIN / "hydraulic-ftc"), *args], capture_output=True, text=True, env=_env(domain), timeout=timeout
+        [str(BIN / "hydraulic-ftc"), *args], capture_output=True, text=True, env=isolated_env(domain), timeout=timeout
     )
 
 
@@ -179,7 +174,7 @@ def test_bad_parameter_is_refused_at_start_up_with_its_name(
         [str(BIN / node), "--ros-args", "--params-file", str(bad)],
         capture_output=True,
         text=True,
-        env=_env(next(_DOMAINS)),
+        env=isolated_env(next(_DOMAINS)),
         timeout=60,
     )
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
@@ -277,7 +272,7 @@ def test_a_killed_node_is_reported_and_the_launcher_exits_non_zero(tmp_path: Pat
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=_env(domain),
+        env=isolated_env(domain),
     )
     try:
         assert _wait_for_message(domain, "/observer/joint_states", 90.0), "the graph did not come up"
@@ -317,7 +312,7 @@ def test_a_killed_launcher_takes_its_nodes_down_and_the_bag_is_finalised(tmp_pat
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        env=_env(domain),
+        env=isolated_env(domain),
     )
     children: list[int] = []
     try:
@@ -426,7 +421,7 @@ def test_namespace_and_remapping_apply_to_the_graph_topics() -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        env=_env(domain),
+        env=isolated_env(domain),
     )
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain)

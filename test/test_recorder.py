@@ -9,19 +9,18 @@ does not wait for acknowledgements: Fast DDS acknowledges at its 3 s heartbeat.)
 
 from __future__ import annotations
 
-import os
 import queue
 import subprocess
 import sys
 import threading
-import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import yaml
+from dds_helpers import isolated_env, wait_for
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -118,15 +117,6 @@ class Ros:
     executor: object
 
 
-def wait_for(what: str, done: Callable[[], bool], timeout: float = DEADLINE_S) -> None:
-    """Poll ``done`` until it holds; fail the test after ``timeout`` [s]."""
-    deadline = time.monotonic() + timeout
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
-
-
 @pytest.fixture
 def ros(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[Ros]:
     """A context in the test's own domain, a node in it and an executor spinning it in a thread.
@@ -162,10 +152,9 @@ class Publisher:
     """The publisher subprocess and its stdout lines."""
 
     def __init__(self, domain: int) -> None:
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         self.proc = subprocess.Popen(
             [sys.executable, "-c", PUBLISHER, str(N)],
-            env=env,
+            env=isolated_env(domain),
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -225,19 +214,33 @@ def test_records_everything_published_and_reads_back(ros: Ros, tmp_path: Path) -
         publisher.expect("ready")
         recorder.start()
         present = {RELIABLE, BEST_EFFORT, LATCHED}
-        wait_for("subscriptions to the publisher's topics", lambda: present <= set(recorder.subscribed()))
+        wait_for(
+            "subscriptions to the publisher's topics", lambda: present <= set(recorder.subscribed()), timeout=DEADLINE_S
+        )
         # Subscriber-side matching too: a reliable writer only keeps 100 samples for a reader it cannot reach yet.
-        wait_for("recorder-side matching", lambda: all(recorder.matched_publishers()[t] >= 1 for t in present))
+        wait_for(
+            "recorder-side matching",
+            lambda: all(recorder.matched_publishers()[t] >= 1 for t in present),
+            timeout=DEADLINE_S,
+        )
         publisher.send("go")
         publisher.expect("sent")
         publisher.expect("late")
-        wait_for("the late topic to be discovered", lambda: recorder.matched_publishers().get(LATE, 0) >= 1)
+        wait_for(
+            "the late topic to be discovered",
+            lambda: recorder.matched_publishers().get(LATE, 0) >= 1,
+            timeout=DEADLINE_S,
+        )
         publisher.send("go")
         publisher.expect("late sent")
         wanted = {RELIABLE: N, LATE: N, LATCHED: 1}
-        wait_for("all reliable samples", lambda: all(recorder.counts().get(t) == n for t, n in wanted.items()))
+        wait_for(
+            "all reliable samples",
+            lambda: all(recorder.counts().get(t) == n for t, n in wanted.items()),
+            timeout=DEADLINE_S,
+        )
         publisher.expect("weak")
-        wait_for("the weak publisher to be reported", lambda: RELIABLE in recorder.unmatched())
+        wait_for("the weak publisher to be reported", lambda: RELIABLE in recorder.unmatched(), timeout=DEADLINE_S)
         assert "recorder_test_publisher" in recorder.unmatched()[RELIABLE][0]
         assert "best_effort to a reliable subscription" in recorder.unmatched()[RELIABLE][0]
         counts = recorder.close()
