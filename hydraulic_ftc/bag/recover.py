@@ -241,25 +241,27 @@ class _Scan:
     rosbag2_metadata: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
 
-    def check_schema(self, sid: int, schema: _Schema) -> bool:
-        """True if ``schema`` is new; a repeated identical schema is fine, a different one under its id is not."""
-        known = self.schemas.get(sid)
-        if known is None:
-            return True
-        if known != schema:
-            raise _DamageError(f"schema id {sid} is redefined differently")
-        return False
 
-    def check_channel(self, cid: int, channel: _Channel) -> bool:
-        """True if ``channel`` is new; its schema must be known, a different channel under its id is damage."""
-        if channel.schema_id != 0 and channel.schema_id not in self.schemas:
-            raise _DamageError(f"channel {cid} ({channel.topic}) refers to unknown schema {channel.schema_id}")
-        known = self.channels.get(cid)
-        if known is None:
-            return True
-        if known != channel:
-            raise _DamageError(f"channel id {cid} is redefined differently")
-        return False
+def _is_new_schema(schemas: dict[int, _Schema], sid: int, schema: _Schema) -> bool:
+    """True if ``schema`` is new; a repeated identical schema is fine, a different one under its id is not."""
+    known = schemas.get(sid)
+    if known is None:
+        return True
+    if known != schema:
+        raise _DamageError(f"schema id {sid} is redefined differently")
+    return False
+
+
+def _is_new_channel(schemas: dict[int, _Schema], channels: dict[int, _Channel], cid: int, channel: _Channel) -> bool:
+    """True if ``channel`` is new; its schema must be known, a different channel under its id is damage."""
+    if channel.schema_id != 0 and channel.schema_id not in schemas:
+        raise _DamageError(f"channel {cid} ({channel.topic}) refers to unknown schema {channel.schema_id}")
+    known = channels.get(cid)
+    if known is None:
+        return True
+    if known != channel:
+        raise _DamageError(f"channel id {cid} is redefined differently")
+    return False
 
 
 class _Output:
@@ -359,18 +361,12 @@ def _chunk_records(body: bytes, scan: _Scan) -> tuple[str, list[tuple[int, Any]]
         rec = _Body(view[pos + _RECORD_HEAD.size : end], f"record 0x{op:02x} in a chunk")
         if op == _OP_SCHEMA:
             sid, schema = _parse_schema(rec)
-            if sid in schemas and schemas[sid] != schema:
-                raise _DamageError(f"schema id {sid} is redefined differently")
-            if sid not in schemas:
+            if _is_new_schema(schemas, sid, schema):
                 schemas[sid] = schema
                 inner.append((op, (sid, schema)))
         elif op == _OP_CHANNEL:
             cid, channel = _parse_channel(rec)
-            if channel.schema_id != 0 and channel.schema_id not in schemas:
-                raise _DamageError(f"channel {cid} ({channel.topic}) refers to unknown schema {channel.schema_id}")
-            if cid in channels and channels[cid] != channel:
-                raise _DamageError(f"channel id {cid} is redefined differently")
-            if cid not in channels:
+            if _is_new_channel(schemas, channels, cid, channel):
                 channels[cid] = channel
                 inner.append((op, (cid, channel)))
         elif op == _OP_MESSAGE:
@@ -437,11 +433,11 @@ def _apply(op: int, body: bytes, scan: _Scan, out: _Output, offset: int) -> None
             _apply_inner(iop, item, scan, out)
     elif op == _OP_SCHEMA:
         sid, schema = _parse_schema(_Body(body, "schema"))
-        if scan.check_schema(sid, schema):
+        if _is_new_schema(scan.schemas, sid, schema):
             _apply_inner(op, (sid, schema), scan, out)
     elif op == _OP_CHANNEL:
         cid, channel = _parse_channel(_Body(body, "channel"))
-        if scan.check_channel(cid, channel):
+        if _is_new_channel(scan.schemas, scan.channels, cid, channel):
             _apply_inner(op, (cid, channel), scan, out)
     elif op == _OP_MESSAGE:
         rec = _Body(body, "message")
